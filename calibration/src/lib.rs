@@ -1,0 +1,1 @@
+//! R-Tac tactile sensor model (work in progress).

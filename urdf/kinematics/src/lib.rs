@@ -1,0 +1,1 @@
+//! Kinematics of the PP-Tac hand (work in progress).
