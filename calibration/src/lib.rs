@@ -1,1 +1,35 @@
-//! R-Tac tactile sensor model (work in progress).
+//! R-Tac tactile sensor model (PP-Tac, RSS 2025).
+//!
+//! A pixel (u, v) of the fingertip camera sees the dome along its undistorted ray
+//! K^-1 [u v 1]^T (z = 1). The paper reconstructs the deformed surface point as
+//! [x y z]^T = A^-1 ((D(u, v) - M(I_delta(u, v))) K^-1 [u v 1]^T - b), where D is the
+//! no-contact reference depth (camera-frame z of the dome point, [`surface`]), M maps the
+//! intensity change to indentation depth ([`depth_table`]) and (A, b) = camera_from_sensor,
+//! found by PnP on pin-jig captures ([`pnp`], [`imprints`]).
+//!
+//! Units: millimetres for lengths, pixels for image coordinates, radians for angles.
+
+pub mod camera;
+pub mod dome;
+pub mod surface;
+
+pub use camera::{CameraIntrinsics, Distortion, IntrinsicsError};
+pub use dome::{AnalyticDome, DomeSurface, MeshError, TriangleMesh};
+pub use surface::{SurfaceProjection, rtac_nominal_camera_from_sensor};
+
+#[cfg(test)]
+pub(crate) mod test_support {
+    use crate::camera::CameraIntrinsics;
+
+    /// The real R-Tac sensor 1 intrinsics (OpenCV calibration shipped with the dataset).
+    pub(crate) fn rtac_intrinsics() -> CameraIntrinsics {
+        serde_json::from_str(
+            r#"{"width": 640, "height": 480,
+            "camera_matrix": [[299.97297618394043, 0.0, 325.2448075365583],
+                              [0.0, 299.81689506705544, 264.8979069809129], [0.0, 0.0, 1.0]],
+            "dist_coeffs": [-0.25971253956661766, 0.0870041618277516, -1.4872719847160291e-05,
+                            -0.00022889520370614243, -0.015351918730466424]}"#,
+        )
+        .unwrap()
+    }
+}
