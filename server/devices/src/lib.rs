@@ -48,3 +48,58 @@ impl LabTime {
         Self((seconds.max(0.0) * 1e9).round() as u64)
     }
 }
+
+/// The lab's one clock. On the real lab and in real-time simulation it follows the wall
+/// clock; for experiments faster than real time it is stepped by the control loop, and
+/// every simulated device reads the same stepped time.
+#[derive(Debug)]
+pub enum LabClock {
+    /// Monotonic wall time since `start`.
+    Wall {
+        /// When the lab started.
+        start: std::time::Instant,
+    },
+    /// Simulated time, advanced explicitly with [`LabClock::advance`].
+    Stepped {
+        /// Current time, nanoseconds.
+        now_ns: std::sync::atomic::AtomicU64,
+    },
+}
+
+impl LabClock {
+    /// A wall clock starting now.
+    pub fn wall() -> Self {
+        LabClock::Wall {
+            start: std::time::Instant::now(),
+        }
+    }
+
+    /// A stepped clock starting at zero.
+    pub fn stepped() -> Self {
+        LabClock::Stepped {
+            now_ns: std::sync::atomic::AtomicU64::new(0),
+        }
+    }
+
+    /// The current lab time.
+    pub fn now(&self) -> LabTime {
+        match self {
+            LabClock::Wall { start } => LabTime(start.elapsed().as_nanos() as u64),
+            LabClock::Stepped { now_ns } => {
+                LabTime(now_ns.load(std::sync::atomic::Ordering::Acquire))
+            }
+        }
+    }
+
+    /// Whether the control loop must advance this clock itself instead of sleeping.
+    pub fn is_stepped(&self) -> bool {
+        matches!(self, LabClock::Stepped { .. })
+    }
+
+    /// Advances a stepped clock by `step_ns`; a wall clock ignores this.
+    pub fn advance(&self, step_ns: u64) {
+        if let LabClock::Stepped { now_ns } = self {
+            now_ns.fetch_add(step_ns, std::sync::atomic::Ordering::AcqRel);
+        }
+    }
+}

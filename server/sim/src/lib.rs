@@ -1,0 +1,28 @@
+//! The simulated PP-Tac lab: the default backend of every device.
+//!
+//! One [`SimWorld`] holds the terrain, the sheet, the hand's motors, the arm and the four
+//! fingertip domes; [`SimHand`], [`SimArm`] and [`SimCamera`] implement the same device traits
+//! as the real drivers and read that world at the lab clock's time. The world advances in
+//! fixed 2 ms physics steps, lazily, up to the time a device asks about, so it runs in real
+//! time on a wall clock and faster than real time on a stepped one.
+//!
+//! What it models and leaves out is written down in `docs/simulation.md`.
+
+mod devices;
+mod hand_model;
+mod lab;
+mod material;
+mod optics;
+mod terrain;
+mod world;
+
+pub use devices::{SharedWorld, SimArm, SimCamera, SimFaults, SimHand, WorldHandle, render_sensor};
+pub use hand_model::{FingertipKinematics, PlaceholderHand};
+pub use lab::{SimLab, SimLabConfig};
+pub use material::{Material, MaterialProperties, SheetSpec};
+pub use optics::{IndentationField, NoiseTable, OpticsParams, SensorOptics};
+pub use terrain::{BOOK_HEIGHT_M, Terrain, TerrainSpec};
+pub use world::{
+    DomeContact, DomeSamples, Indenter, MAX_INDENTATION_MM, PHYSICS_STEP_NS, READY_POSE_RAD,
+    SimWorld, home_wrist_pose,
+};

@@ -1,0 +1,164 @@
+//! Thin flat objects the hand picks up, with the properties the contact and grasp models use.
+
+/// The paper's four test materials.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, Default, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "snake_case")]
+pub enum Material {
+    /// Printer paper, 80 g/m^2.
+    #[default]
+    Paper,
+    /// A thin polyethylene bag.
+    PlasticBag,
+    /// Cotton cloth.
+    Cloth,
+    /// A kraft paper bag.
+    KraftPaper,
+}
+
+/// Physical properties of one layer of a material, as the sim uses them.
+///
+/// Figures are typical published values for these materials, rounded; the sim is meant to
+/// rank materials as the paper's experiments do, not to predict a particular sheet.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct MaterialProperties {
+    /// Thickness of one layer, millimetres.
+    pub thickness_mm: f64,
+    /// Static friction coefficient between the silicone dome and the material.
+    pub friction_fingertip: f64,
+    /// Static friction coefficient between the material and the terrain.
+    pub friction_terrain: f64,
+    /// Bending stiffness of one layer, N*mm (resistance to buckling into a pinch).
+    pub bending_stiffness_n_mm: f64,
+    /// Areal mass, g/m^2.
+    pub areal_mass_g_m2: f64,
+    /// How strongly the sheet wrinkles under a sliding fingertip, 0..1 (drives the wrinkle
+    /// texture the tactile camera sees).
+    pub wrinkle_tendency: f64,
+}
+
+impl Material {
+    /// All materials, in the paper's order.
+    pub const ALL: [Material; 4] = [
+        Material::Paper,
+        Material::PlasticBag,
+        Material::Cloth,
+        Material::KraftPaper,
+    ];
+
+    /// Properties of one layer.
+    pub fn properties(self) -> MaterialProperties {
+        match self {
+            Material::Paper => MaterialProperties {
+                thickness_mm: 0.1,
+                friction_fingertip: 0.9,
+                friction_terrain: 0.35,
+                bending_stiffness_n_mm: 0.25,
+                areal_mass_g_m2: 80.0,
+                wrinkle_tendency: 0.3,
+            },
+            Material::PlasticBag => MaterialProperties {
+                thickness_mm: 0.02,
+                friction_fingertip: 0.6,
+                friction_terrain: 0.25,
+                bending_stiffness_n_mm: 0.002,
+                areal_mass_g_m2: 18.0,
+                wrinkle_tendency: 0.9,
+            },
+            Material::Cloth => MaterialProperties {
+                thickness_mm: 0.4,
+                friction_fingertip: 1.0,
+                friction_terrain: 0.6,
+                bending_stiffness_n_mm: 0.01,
+                areal_mass_g_m2: 150.0,
+                wrinkle_tendency: 0.7,
+            },
+            Material::KraftPaper => MaterialProperties {
+                thickness_mm: 0.15,
+                friction_fingertip: 0.8,
+                friction_terrain: 0.4,
+                bending_stiffness_n_mm: 0.6,
+                areal_mass_g_m2: 120.0,
+                wrinkle_tendency: 0.2,
+            },
+        }
+    }
+}
+
+/// The sheet lying on the terrain: a material, a number of bonded layers and its extent.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SheetSpec {
+    /// What it is made of.
+    #[serde(default)]
+    pub material: Material,
+    /// Number of bonded layers (the paper's ablation: 1, 3, 5, 7).
+    #[serde(default = "default_layers")]
+    pub layers: u32,
+    /// World x, y of the sheet's centre, metres.
+    #[serde(default)]
+    pub centre_m: [f64; 2],
+    /// Side lengths along world x and y, metres (default A4, 0.297 x 0.21).
+    #[serde(default = "default_size")]
+    pub size_m: [f64; 2],
+}
+
+fn default_layers() -> u32 {
+    1
+}
+
+fn default_size() -> [f64; 2] {
+    [0.297, 0.21]
+}
+
+impl Default for SheetSpec {
+    fn default() -> Self {
+        Self {
+            material: Material::Paper,
+            layers: 1,
+            centre_m: [0.0, 0.0],
+            size_m: default_size(),
+        }
+    }
+}
+
+impl SheetSpec {
+    /// Checks the parameters, naming the field that is out of range.
+    pub fn validate(&self) -> Result<(), String> {
+        if !(1..=20).contains(&self.layers) {
+            return Err(format!(
+                "sheet.layers must be within 1..=20, got {}",
+                self.layers
+            ));
+        }
+        if self.size_m.iter().any(|side| !(0.01..=1.0).contains(side)) {
+            return Err(format!(
+                "sheet.size_m sides must be within 0.01..=1.0 m, got {:?}",
+                self.size_m
+            ));
+        }
+        if self
+            .centre_m
+            .iter()
+            .any(|c| !c.is_finite() || c.abs() > 1.0)
+        {
+            return Err(format!(
+                "sheet.centre_m must be within 1 m of the origin, got {:?}",
+                self.centre_m
+            ));
+        }
+        Ok(())
+    }
+
+    /// Total thickness of the stack, metres.
+    pub fn thickness_m(&self) -> f64 {
+        self.material.properties().thickness_mm * 1e-3 * f64::from(self.layers)
+    }
+
+    /// Whether the sheet covers world (x, y).
+    pub fn covers(&self, x_m: f64, y_m: f64) -> bool {
+        (x_m - self.centre_m[0]).abs() <= self.size_m[0] * 0.5
+            && (y_m - self.centre_m[1]).abs() <= self.size_m[1] * 0.5
+    }
+}

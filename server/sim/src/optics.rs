@@ -1,0 +1,256 @@
+//! The simulated R-Tac camera's optical model: from an indentation field on the dome to an
+//! 8-bit grey frame.
+//!
+//! The reference (no-contact) image has the R-Tac's look: a lit dome with vignetting, eight
+//! LED glare arcs at its rim and a dark surround. Indentation darkens a pixel by
+//! `contrast * (1 - exp(-d / depth_scale))` grey levels, a monotone curve, so that a depth
+//! table M fitted from a ball press can invert it; shot noise grows with the square root of
+//! the grey level.
+
+use std::sync::Arc;
+
+use nalgebra::{Isometry3, Point2, Point3, Vector3};
+use pptac_calibration::{AnalyticDome, CameraIntrinsics, DomeSurface, SurfaceProjection};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::world::{DomeSamples, standard_normal};
+
+/// Parameters of the optical model.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct OpticsParams {
+    /// Grey levels lost at infinite indentation.
+    pub contrast_levels: f32,
+    /// Depth scale of the exponential fall-off, mm.
+    pub depth_scale_mm: f32,
+    /// Shot noise: standard deviation = this * sqrt(grey level).
+    pub shot_noise_per_sqrt_level: f32,
+    /// Grey level of the lit dome at the image centre.
+    pub dome_level: f32,
+    /// Grey level of the dark surround.
+    pub surround_level: f32,
+}
+
+impl Default for OpticsParams {
+    fn default() -> Self {
+        Self {
+            contrast_levels: 90.0,
+            depth_scale_mm: 2.0,
+            shot_noise_per_sqrt_level: 0.08,
+            dome_level: 185.0,
+            surround_level: 18.0,
+        }
+    }
+}
+
+impl OpticsParams {
+    /// Grey levels lost at indentation `depth_mm` (the inverse of a perfect depth table).
+    pub fn intensity_drop(&self, depth_mm: f32) -> f32 {
+        if depth_mm <= 0.0 {
+            0.0
+        } else {
+            self.contrast_levels * (1.0 - (-depth_mm / self.depth_scale_mm).exp())
+        }
+    }
+}
+
+/// An indentation field: indentation (mm) at a dome surface point (sensor frame, mm) with its
+/// outward unit normal.
+pub type IndentationField<'a> = &'a dyn Fn(&Point3<f64>, &Vector3<f64>) -> f64;
+
+/// Length of the shared table of Gaussian samples; longer than a frame, so that no noise
+/// pattern repeats inside one frame.
+const NOISE_TABLE_LEN: usize = 1 << 19;
+
+/// A table of standard normal samples shared by every simulated camera.
+#[derive(Debug)]
+pub struct NoiseTable(Vec<f32>);
+
+impl NoiseTable {
+    /// Draws the table from `seed`.
+    pub fn new(seed: u64) -> Arc<Self> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        Arc::new(Self(
+            (0..NOISE_TABLE_LEN)
+                .map(|_| standard_normal(&mut rng) as f32)
+                .collect(),
+        ))
+    }
+}
+
+/// One masked pixel: where its ray meets the dome.
+#[derive(Debug, Clone, Copy)]
+struct DomePixel {
+    index: u32,
+    point_sensor_mm: Point3<f64>,
+    normal_sensor: Vector3<f64>,
+}
+
+/// The optics of one simulated sensor: its camera, its pose in the sensor, its reference image.
+#[derive(Debug)]
+pub struct SensorOptics {
+    intrinsics: CameraIntrinsics,
+    camera_from_sensor: Isometry3<f64>,
+    dome: DomeSurface,
+    params: OpticsParams,
+    reference: Vec<u8>,
+    noise_sigma: Vec<f32>,
+    dome_pixels: Vec<DomePixel>,
+    noise: Arc<NoiseTable>,
+}
+
+impl SensorOptics {
+    /// Builds the optics of a sensor; `seed` draws its fixed-pattern texture.
+    pub fn new(
+        intrinsics: CameraIntrinsics,
+        camera_from_sensor: Isometry3<f64>,
+        dome: AnalyticDome,
+        params: OpticsParams,
+        noise: Arc<NoiseTable>,
+        seed: u64,
+    ) -> Self {
+        let dome = DomeSurface::Analytic(dome);
+        let projection = SurfaceProjection::compute(&intrinsics, &camera_from_sensor, &dome);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let pixel_count = intrinsics.pixel_count();
+        let mut reference = vec![0u8; pixel_count];
+        let mut dome_pixels = Vec::new();
+        let base_z_mm = match dome {
+            DomeSurface::Analytic(analytic) => analytic.base_z_mm,
+            DomeSurface::Mesh(_) => 0.0,
+        };
+        for (index, value) in reference.iter_mut().enumerate() {
+            let texture: f32 = rng.random_range(-2.0..2.0);
+            let (Some(point), Some(normal)) = (
+                projection.surface_point_sensor_mm(index),
+                projection.surface_normal_sensor(index),
+            ) else {
+                *value = (params.surround_level + texture).round().clamp(0.0, 255.0) as u8;
+                continue;
+            };
+            let point: Point3<f64> = point.cast();
+            let normal: Vector3<f64> = normal.cast();
+            dome_pixels.push(DomePixel {
+                index: index as u32,
+                point_sensor_mm: point,
+                normal_sensor: normal,
+            });
+            *value = reference_level(&params, &point, &camera_from_sensor, base_z_mm, texture);
+        }
+        let noise_sigma = reference
+            .iter()
+            .map(|&level| params.shot_noise_per_sqrt_level * f32::from(level).max(1.0).sqrt())
+            .collect();
+        Self {
+            intrinsics,
+            camera_from_sensor,
+            dome,
+            params,
+            reference,
+            noise_sigma,
+            dome_pixels,
+            noise,
+        }
+    }
+
+    /// The camera's intrinsics.
+    pub fn intrinsics(&self) -> &CameraIntrinsics {
+        &self.intrinsics
+    }
+
+    /// The true camera_from_sensor of this sensor (what calibration should recover).
+    pub fn camera_from_sensor(&self) -> &Isometry3<f64> {
+        &self.camera_from_sensor
+    }
+
+    /// The dome surface.
+    pub fn dome(&self) -> &DomeSurface {
+        &self.dome
+    }
+
+    /// The model's parameters.
+    pub fn params(&self) -> &OpticsParams {
+        &self.params
+    }
+
+    /// The noise-free no-contact image.
+    pub fn reference(&self) -> &[u8] {
+        &self.reference
+    }
+
+    /// Samples of the dome surface for contact (every `stride`-th dome pixel).
+    pub fn dome_samples(&self, stride: usize) -> DomeSamples {
+        let picked: Vec<&DomePixel> = self.dome_pixels.iter().step_by(stride.max(1)).collect();
+        let bounding_radius_mm = picked
+            .iter()
+            .map(|pixel| pixel.point_sensor_mm.coords.norm())
+            .fold(0.0, f64::max);
+        DomeSamples {
+            points_sensor_mm: picked.iter().map(|pixel| pixel.point_sensor_mm).collect(),
+            normals_sensor: picked.iter().map(|pixel| pixel.normal_sensor).collect(),
+            bounding_radius_mm,
+        }
+    }
+
+    /// The image pixel at which a sensor-frame point appears, if in view.
+    pub fn project_sensor_point(&self, point_sensor_mm: &Point3<f64>) -> Option<Point2<f64>> {
+        self.intrinsics
+            .project(&(self.camera_from_sensor * point_sensor_mm))
+    }
+
+    /// Renders a frame into `out` (width * height bytes). `indentation_mm` gives the indentation
+    /// at a dome surface point (sensor frame, mm) with its outward normal; `None` means no
+    /// contact anywhere, which skips the per-pixel field. `noise_seed` picks the noise.
+    pub fn render(
+        &self,
+        indentation_mm: Option<IndentationField<'_>>,
+        noise_seed: u64,
+        out: &mut [u8],
+    ) {
+        let table = &self.noise.0;
+        let start = (noise_seed as usize).wrapping_mul(0x9E37_79B9) % NOISE_TABLE_LEN;
+        for (index, (value, (&level, &sigma))) in out
+            .iter_mut()
+            .zip(self.reference.iter().zip(self.noise_sigma.iter()))
+            .enumerate()
+        {
+            let noise = table[(start + index) % NOISE_TABLE_LEN] * sigma;
+            *value = (f32::from(level) + noise).round().clamp(0.0, 255.0) as u8;
+        }
+        let Some(indentation_mm) = indentation_mm else {
+            return;
+        };
+        for pixel in &self.dome_pixels {
+            let depth_mm = indentation_mm(&pixel.point_sensor_mm, &pixel.normal_sensor);
+            if depth_mm <= 0.0 {
+                continue;
+            }
+            let index = pixel.index as usize;
+            let noise = table[(start + index) % NOISE_TABLE_LEN] * self.noise_sigma[index];
+            let level =
+                f32::from(self.reference[index]) - self.params.intensity_drop(depth_mm as f32);
+            out[index] = (level + noise).round().clamp(0.0, 255.0) as u8;
+        }
+    }
+}
+
+/// Grey level of a dome pixel without contact: vignetting towards the rim, LED glare arcs
+/// just above the elastomer's base, and a fixed-pattern texture.
+fn reference_level(
+    params: &OpticsParams,
+    point_sensor_mm: &Point3<f64>,
+    camera_from_sensor: &Isometry3<f64>,
+    base_z_mm: f64,
+    texture: f32,
+) -> u8 {
+    let in_camera = camera_from_sensor * point_sensor_mm;
+    let cos_angle = (in_camera.z / in_camera.coords.norm()).clamp(0.0, 1.0) as f32;
+    let mut level = params.dome_level * (0.6 + 0.4 * cos_angle * cos_angle) + texture;
+    let azimuth = point_sensor_mm.y.atan2(point_sensor_mm.x);
+    let led_spacing = std::f64::consts::TAU / 8.0;
+    let from_led = (azimuth.rem_euclid(led_spacing) - led_spacing * 0.5).abs();
+    if point_sensor_mm.z < base_z_mm + 2.0 && from_led < 0.22 {
+        level = 255.0;
+    }
+    level.round().clamp(0.0, 255.0) as u8
+}

@@ -1,0 +1,454 @@
+//! The simulated lab's physical state and how it advances in time.
+
+use std::sync::Arc;
+
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use pptac_devices::{ArmFault, Finger, JOINT_COUNT, JOINTS, JointVector, LabTime, clamp_to_limits};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::hand_model::FingertipKinematics;
+use crate::material::SheetSpec;
+use crate::terrain::{Terrain, TerrainSpec};
+
+/// Physics step of the sim, nanoseconds (2 ms: well above the motors' and arm's bandwidth).
+pub const PHYSICS_STEP_NS: u64 = 2_000_000;
+/// Deepest indentation the elastomer takes before the fingertip is blocked, millimetres.
+pub const MAX_INDENTATION_MM: f64 = 4.0;
+/// Longest stretch of time one call integrates; a longer gap is skipped, not replayed.
+const MAX_CATCH_UP_NS: u64 = 500_000_000;
+
+/// Motor model of the simulated XC330-M288-T in current-based position mode.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MotorModel {
+    /// Time constant of the position loop, seconds.
+    pub time_constant_s: f64,
+    /// Joint speed limit, rad/s.
+    pub max_speed_rad_s: f64,
+    /// Current limit, mA (address 38 on the real motor).
+    pub current_limit_ma: f64,
+    /// Current per radian of tracking error, mA/rad.
+    pub current_per_error_ma_rad: f64,
+    /// Standard deviation of the present-current reading, mA.
+    pub current_noise_ma: f64,
+}
+
+impl Default for MotorModel {
+    fn default() -> Self {
+        Self {
+            time_constant_s: 0.05,
+            max_speed_rad_s: 6.0,
+            current_limit_ma: 800.0,
+            current_per_error_ma_rad: 1500.0,
+            current_noise_ma: 3.0,
+        }
+    }
+}
+
+/// Arm model: how fast the simulated FR3 follows wrist-pose commands.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ArmModel {
+    /// Wrist translation speed limit, m/s.
+    pub max_speed_m_s: f64,
+    /// Wrist rotation speed limit, rad/s.
+    pub max_rotation_rad_s: f64,
+}
+
+impl Default for ArmModel {
+    fn default() -> Self {
+        Self {
+            max_speed_m_s: 0.2,
+            max_rotation_rad_s: 1.0,
+        }
+    }
+}
+
+/// An indenter pressed straight into one sensor, in its own frame: the calibration jig's
+/// pins, the calibration ball, or a shaped stamp. Used by the calibration wizard on the sim.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Indenter {
+    /// Pins of the jig, each a cylinder of `radius_mm` pushing the dome in by `depth_mm`
+    /// at the given sensor-frame surface points (mm).
+    Pins {
+        /// Pin tips, sensor frame, mm.
+        tips_sensor_mm: Vec<Point3<f64>>,
+        /// Pin radius, mm.
+        radius_mm: f64,
+        /// Indentation at each pin, mm.
+        depth_mm: f64,
+    },
+    /// A rigid ball of `radius_mm` with its centre at `centre_sensor_mm`.
+    Ball {
+        /// Ball centre, sensor frame, mm.
+        centre_sensor_mm: Point3<f64>,
+        /// Ball radius, mm.
+        radius_mm: f64,
+    },
+}
+
+impl Indenter {
+    /// Indentation (mm) this indenter causes at a dome surface point with outward normal `normal`.
+    pub fn indentation_mm(&self, surface_sensor_mm: &Point3<f64>, normal: &Vector3<f64>) -> f64 {
+        match self {
+            Indenter::Pins {
+                tips_sensor_mm,
+                radius_mm,
+                depth_mm,
+            } => tips_sensor_mm
+                .iter()
+                .map(|tip| {
+                    let offset = surface_sensor_mm - tip;
+                    let lateral = (offset - normal * offset.dot(normal)).norm();
+                    // A rounded pin tip: full depth inside, smooth fall-off over 0.3 mm.
+                    let edge = ((lateral - radius_mm) / 0.3).clamp(0.0, 1.0);
+                    depth_mm * (1.0 - edge * edge * (3.0 - 2.0 * edge))
+                })
+                .fold(0.0, f64::max),
+            Indenter::Ball {
+                centre_sensor_mm,
+                radius_mm,
+            } => {
+                // Depth along the surface normal from the surface point to the ball's far side.
+                let to_centre = centre_sensor_mm - surface_sensor_mm;
+                let along = to_centre.dot(normal);
+                let lateral_sq = to_centre.norm_squared() - along * along;
+                let radius_sq = radius_mm * radius_mm;
+                if lateral_sq >= radius_sq {
+                    return 0.0;
+                }
+                // The ball surface nearest the dome, measured inward from the surface point.
+                (-(along - (radius_sq - lateral_sq).sqrt())).max(0.0)
+            }
+        }
+    }
+}
+
+/// The dome's undeformed outer surface, sampled, for contact against the terrain.
+#[derive(Debug, Clone)]
+pub struct DomeSamples {
+    /// Surface points, sensor frame, mm.
+    pub points_sensor_mm: Vec<Point3<f64>>,
+    /// Outward unit normals at those points, sensor frame.
+    pub normals_sensor: Vec<Vector3<f64>>,
+    /// Radius of a sphere about the sensor origin containing every point, mm.
+    pub bounding_radius_mm: f64,
+}
+
+/// The state of the simulated hand's motors.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SimHandState {
+    /// Joint positions, rad.
+    pub position_rad: JointVector,
+    /// Joint velocities, rad/s.
+    pub velocity_rad_s: JointVector,
+    /// Goal positions, rad.
+    pub goal_rad: JointVector,
+    /// Motor currents, mA.
+    pub current_ma: JointVector,
+    /// Hardware error byte per motor (the sim sets it only through fault injection).
+    pub hardware_error: [u8; JOINT_COUNT],
+    /// Torque enabled.
+    pub torque_enabled: bool,
+}
+
+/// The state of the simulated arm.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimArmState {
+    /// Measured wrist pose, world, metres.
+    pub world_from_wrist: Isometry3<f64>,
+    /// Commanded wrist pose.
+    pub commanded_world_from_wrist: Isometry3<f64>,
+    /// Stopped (e-stop or user stop): ignores commands.
+    pub stopped: bool,
+    /// Injected faults.
+    pub faults: Vec<ArmFault>,
+}
+
+/// Contact of one fingertip dome with the sheet/terrain, as last computed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DomeContact {
+    /// World-from-sensor transform, metres.
+    pub world_from_sensor: Isometry3<f64>,
+    /// Deepest indentation of the dome surface, mm (0 without contact).
+    pub max_indentation_mm: f64,
+}
+
+/// Everything the sim knows, advanced in fixed physics steps.
+pub struct SimWorld {
+    time: LabTime,
+    terrain: Terrain,
+    sheet: SheetSpec,
+    motor: MotorModel,
+    arm_model: ArmModel,
+    kinematics: Arc<dyn FingertipKinematics>,
+    dome: DomeSamples,
+    /// Hand motors.
+    pub hand: SimHandState,
+    /// Arm.
+    pub arm: SimArmState,
+    contacts: [DomeContact; 4],
+    indenters: [Option<Indenter>; 4],
+    rng: ChaCha8Rng,
+}
+
+/// Ready pose of the hand: fingers curled so the domes face the table.
+pub const READY_POSE_RAD: JointVector = [
+    0.0, 0.8, 0.6, 0.4, 0.0, 0.8, 0.6, 0.4, 0.0, 0.8, 0.6, 0.4, 0.4, 0.9, 0.5, 0.4,
+];
+
+/// Wrist pose at start: above the sheet, hand level, domes about a centimetre over the table.
+pub fn home_wrist_pose() -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::new(-0.08, 0.0, 0.135),
+        UnitQuaternion::identity(),
+    )
+}
+
+impl SimWorld {
+    /// A world at time zero with the hand flat (all joints at zero, as after power-up) and
+    /// the arm at its home pose.
+    pub fn new(
+        terrain: TerrainSpec,
+        sheet: SheetSpec,
+        kinematics: Arc<dyn FingertipKinematics>,
+        dome: DomeSamples,
+        seed: u64,
+    ) -> Self {
+        let home = home_wrist_pose();
+        let position_rad = clamp_to_limits(&[0.0; JOINT_COUNT]);
+        let mut world = Self {
+            time: LabTime(0),
+            terrain: Terrain::new(terrain),
+            sheet,
+            motor: MotorModel::default(),
+            arm_model: ArmModel::default(),
+            kinematics,
+            dome,
+            hand: SimHandState {
+                position_rad,
+                velocity_rad_s: [0.0; JOINT_COUNT],
+                goal_rad: position_rad,
+                current_ma: [0.0; JOINT_COUNT],
+                hardware_error: [0; JOINT_COUNT],
+                torque_enabled: true,
+            },
+            arm: SimArmState {
+                world_from_wrist: home,
+                commanded_world_from_wrist: home,
+                stopped: false,
+                faults: Vec::new(),
+            },
+            contacts: [DomeContact {
+                world_from_sensor: Isometry3::identity(),
+                max_indentation_mm: 0.0,
+            }; 4],
+            indenters: [None, None, None, None],
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        };
+        world.contacts =
+            world.compute_contacts(&world.hand.position_rad, &world.arm.world_from_wrist);
+        world
+    }
+
+    /// Current simulated time.
+    pub fn time(&self) -> LabTime {
+        self.time
+    }
+
+    /// The terrain under the sheet.
+    pub fn terrain(&self) -> &Terrain {
+        &self.terrain
+    }
+
+    /// The sheet on the terrain.
+    pub fn sheet(&self) -> &SheetSpec {
+        &self.sheet
+    }
+
+    /// Replaces terrain and sheet (the grasp panel's sim settings).
+    pub fn set_scene(&mut self, terrain: TerrainSpec, sheet: SheetSpec) {
+        self.terrain = Terrain::new(terrain);
+        self.sheet = sheet;
+        self.contacts = self.compute_contacts(&self.hand.position_rad, &self.arm.world_from_wrist);
+    }
+
+    /// The dome's surface samples used for contact.
+    pub fn dome(&self) -> &DomeSamples {
+        &self.dome
+    }
+
+    /// Last computed contact of each dome, in `Finger::ALL` order.
+    pub fn contacts(&self) -> &[DomeContact; 4] {
+        &self.contacts
+    }
+
+    /// The indenter pressed into a sensor, if any.
+    pub fn indenter(&self, sensor: Finger) -> Option<&Indenter> {
+        self.indenters[sensor.index()].as_ref()
+    }
+
+    /// Presses an indenter into a sensor (or lifts it with `None`).
+    pub fn set_indenter(&mut self, sensor: Finger, indenter: Option<Indenter>) {
+        self.indenters[sensor.index()] = indenter;
+    }
+
+    /// Height of the contact surface (terrain plus the sheet where it lies), world metres.
+    pub fn surface_height_m(&self, x_m: f64, y_m: f64) -> f64 {
+        let terrain = self.terrain.height_m(x_m, y_m);
+        if self.sheet.covers(x_m, y_m) {
+            terrain + self.sheet.thickness_m()
+        } else {
+            terrain
+        }
+    }
+
+    /// Indentation (mm) of the dome surface point `surface_sensor_mm` of a dome posed at
+    /// `world_from_sensor`, pressed into the sheet/terrain: the vertical overlap.
+    pub fn terrain_indentation_mm(
+        &self,
+        world_from_sensor: &Isometry3<f64>,
+        surface_sensor_mm: &Point3<f64>,
+    ) -> f64 {
+        let world = world_from_sensor * Point3::from(surface_sensor_mm.coords * 1e-3);
+        ((self.surface_height_m(world.x, world.y) - world.z) * 1e3).max(0.0)
+    }
+
+    /// Integrates the world up to `target` in fixed physics steps.
+    pub fn advance_to(&mut self, target: LabTime) {
+        if target.0 > self.time.0 + MAX_CATCH_UP_NS {
+            self.time = LabTime(target.0 - MAX_CATCH_UP_NS);
+        }
+        while self.time.0 + PHYSICS_STEP_NS <= target.0 {
+            self.step(PHYSICS_STEP_NS as f64 * 1e-9);
+            self.time = LabTime(self.time.0 + PHYSICS_STEP_NS);
+        }
+    }
+
+    fn step(&mut self, dt_s: f64) {
+        let previous_q = self.hand.position_rad;
+        let previous_wrist = self.arm.world_from_wrist;
+        let mut q = previous_q;
+        if self.hand.torque_enabled {
+            for (joint, value) in q.iter_mut().enumerate() {
+                let speed = ((self.hand.goal_rad[joint] - *value) / self.motor.time_constant_s)
+                    .clamp(-self.motor.max_speed_rad_s, self.motor.max_speed_rad_s);
+                *value += speed * dt_s;
+            }
+        }
+        let wrist = if self.arm.stopped {
+            previous_wrist
+        } else {
+            self.step_arm(dt_s)
+        };
+
+        let mut contacts = self.compute_contacts(&q, &wrist);
+        let mut blocked = [false; 4];
+        for finger in Finger::ALL {
+            let i = finger.index();
+            if contacts[i].max_indentation_mm > MAX_INDENTATION_MM
+                && contacts[i].max_indentation_mm > self.contacts[i].max_indentation_mm
+            {
+                blocked[i] = true;
+                for (joint, spec) in JOINTS.iter().enumerate() {
+                    if spec.finger == finger {
+                        q[joint] = previous_q[joint];
+                    }
+                }
+            }
+        }
+        let mut final_wrist = wrist;
+        if blocked.iter().any(|&b| b) {
+            contacts = self.compute_contacts(&q, &wrist);
+            let arm_still_pushes = (0..4).any(|i| {
+                contacts[i].max_indentation_mm > MAX_INDENTATION_MM
+                    && contacts[i].max_indentation_mm > self.contacts[i].max_indentation_mm
+            });
+            if arm_still_pushes {
+                final_wrist = previous_wrist;
+                contacts = self.compute_contacts(&q, &final_wrist);
+            }
+        }
+
+        for joint in 0..JOINT_COUNT {
+            self.hand.velocity_rad_s[joint] = (q[joint] - previous_q[joint]) / dt_s;
+            let error = self.hand.goal_rad[joint] - q[joint];
+            let noise = self.motor.current_noise_ma * standard_normal(&mut self.rng);
+            self.hand.current_ma[joint] = if self.hand.torque_enabled {
+                (error * self.motor.current_per_error_ma_rad)
+                    .clamp(-self.motor.current_limit_ma, self.motor.current_limit_ma)
+                    + noise
+            } else {
+                noise
+            };
+        }
+        self.hand.position_rad = q;
+        self.arm.world_from_wrist = final_wrist;
+        self.contacts = contacts;
+    }
+
+    fn step_arm(&self, dt_s: f64) -> Isometry3<f64> {
+        let current = self.arm.world_from_wrist;
+        let target = self.arm.commanded_world_from_wrist;
+        let delta = target.translation.vector - current.translation.vector;
+        let max_step = self.arm_model.max_speed_m_s * dt_s;
+        let translation = if delta.norm() > max_step {
+            current.translation.vector + delta.normalize() * max_step
+        } else {
+            target.translation.vector
+        };
+        let angle = current.rotation.angle_to(&target.rotation);
+        let max_turn = self.arm_model.max_rotation_rad_s * dt_s;
+        let rotation = if angle > max_turn {
+            current.rotation.slerp(&target.rotation, max_turn / angle)
+        } else {
+            target.rotation
+        };
+        Isometry3::from_parts(Translation3::from(translation), rotation)
+    }
+
+    fn compute_contacts(
+        &self,
+        q: &JointVector,
+        world_from_wrist: &Isometry3<f64>,
+    ) -> [DomeContact; 4] {
+        let poses = self.kinematics.world_from_sensors(world_from_wrist, q);
+        poses.map(|world_from_sensor| {
+            let centre = world_from_sensor.translation.vector;
+            let reach_m = self.dome.bounding_radius_mm * 1e-3;
+            let highest =
+                self.terrain.max_height_near_m(centre.x, reach_m) + self.sheet.thickness_m();
+            let max_indentation_mm = if centre.z - reach_m > highest {
+                0.0
+            } else {
+                self.dome
+                    .points_sensor_mm
+                    .iter()
+                    .map(|point| self.terrain_indentation_mm(&world_from_sensor, point))
+                    .fold(0.0, f64::max)
+            };
+            DomeContact {
+                world_from_sensor,
+                max_indentation_mm,
+            }
+        })
+    }
+
+    /// Sets motor goals (clamped to the joint limits).
+    pub fn set_goal_rad(&mut self, goal_rad: &JointVector) {
+        self.hand.goal_rad = clamp_to_limits(goal_rad);
+    }
+
+    /// A standard normal sample from the world's random stream (for sensor noise).
+    pub fn noise(&mut self) -> f64 {
+        standard_normal(&mut self.rng)
+    }
+}
+
+/// One standard normal sample (Box-Muller).
+pub fn standard_normal(rng: &mut impl Rng) -> f64 {
+    let u1: f64 = rng.random_range(f64::EPSILON..1.0);
+    let u2: f64 = rng.random();
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
