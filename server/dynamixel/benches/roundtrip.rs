@@ -53,6 +53,19 @@ fn run(label: &str, baud: u32, simulate_wire_time: bool, ticks: usize) {
     if stats.retries > 0 || stats.timeouts > 0 {
         println!("  retries {} timeouts {}", stats.retries, stats.timeouts);
     }
+    if simulate_wire_time {
+        // What a silent motor costs: every attempt waits out its timeout.
+        emulator.control().set_dead(11, true);
+        let start = Instant::now();
+        let failed = hand.read_state().is_err();
+        println!(
+            "  motor 11 silent: read_state {} after {:.1} ms (retries {}, margin {} us)",
+            if failed { "failed" } else { "passed" },
+            start.elapsed().as_secs_f64() * 1e3,
+            hand.config().retries,
+            hand.config().timeout_margin_us,
+        );
+    }
     drop(hand);
     emulator.stop().expect("emulator stops");
 }

@@ -62,6 +62,42 @@ pub struct BusStats {
     pub retries: u64,
 }
 
+/// Time to send `bytes` at `baud` (8N1: 10 bits a byte).
+pub fn wire_time(baud: u32, bytes: usize) -> Duration {
+    Duration::from_nanos(bytes as u64 * BITS_PER_BYTE * 1_000_000_000 / u64::from(baud.max(1)))
+}
+
+/// How long to wait, after sending `tx_bytes`, for status packets carrying `data_lengths`
+/// bytes each: wire time of the instruction and of the answers (plus a quarter for byte
+/// stuffing and gaps between bytes), one return delay per answer, and the fixed margin.
+pub fn reply_timeout(
+    baud: u32,
+    timing: &BusTiming,
+    tx_bytes: usize,
+    data_lengths: &[usize],
+) -> Duration {
+    let rx_bytes: usize = data_lengths
+        .iter()
+        .map(|length| STATUS_OVERHEAD_BYTES + length)
+        .sum();
+    let wire = wire_time(baud, tx_bytes) + wire_time(baud, rx_bytes) * 5 / 4;
+    let delays =
+        Duration::from_micros(u64::from(timing.return_delay_us) * data_lengths.len() as u64);
+    wire + delays + Duration::from_micros(u64::from(timing.margin_us))
+}
+
+/// The FTDI latency timer of a USB serial port (the U2D2 is an FTDI FT232H), milliseconds,
+/// read from sysfs; `None` for other ports (a pty, a CDC-ACM adapter). The FTDI chip holds
+/// received bytes up to this long before sending them over USB: the factory 16 ms dwarfs a
+/// whole sync read at 4 Mbps, so set it to 1 (`echo 1 >
+/// /sys/bus/usb-serial/devices/ttyUSB0/latency_timer`, or a udev rule).
+pub fn usb_latency_timer_ms(port: &str) -> Option<u32> {
+    let device = std::fs::canonicalize(port).ok()?;
+    let name = device.file_name()?.to_str()?.to_string();
+    let path = format!("/sys/bus/usb-serial/devices/{name}/latency_timer");
+    std::fs::read_to_string(path).ok()?.trim().parse().ok()
+}
+
 /// A motor's answer to a read: its id, the bytes read and the alert bit of its status.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct MotorData {
@@ -110,7 +146,9 @@ struct Attempt {
 impl DynamixelBus {
     /// Opens `port` (e.g. `/dev/ttyUSB0`, or a `/dev/serial/by-id/...` link) at `baud`.
     ///
-    /// Nothing is sent: a wrong baud rate shows only at the first exchange.
+    /// Nothing is sent: a wrong baud rate shows only at the first exchange. On an FTDI port
+    /// the margin is raised to at least the latency timer plus 2 ms (see
+    /// [`usb_latency_timer_ms`]), so that a slow adapter reads as slow, not as silent.
     pub fn open(port: &str, baud: u32, timing: BusTiming) -> Result<Self, DxlError> {
         if !SUPPORTED_BAUD_RATES.contains(&baud) {
             return Err(DxlError::Config(format!(
@@ -125,6 +163,11 @@ impl DynamixelBus {
                 baud,
                 source,
             })?;
+        // Answers cannot come sooner than the adapter passes them on.
+        let mut timing = timing;
+        if let Some(latency_ms) = usb_latency_timer_ms(port) {
+            timing.margin_us = timing.margin_us.max(latency_ms * 1000 + 2000);
+        }
         Ok(Self {
             port: serial,
             port_name: port.to_string(),
@@ -158,22 +201,13 @@ impl DynamixelBus {
 
     /// Time to send `bytes` at this baud rate.
     pub fn wire_time(&self, bytes: usize) -> Duration {
-        Duration::from_micros(bytes as u64 * BITS_PER_BYTE * 1_000_000 / u64::from(self.baud))
+        wire_time(self.baud, bytes)
     }
 
     /// How long to wait after sending `tx_bytes` for answers carrying `data_lengths` bytes
-    /// each: wire time of the instruction and the answers (plus a quarter for stuffing and
-    /// gaps between bytes), a return delay per answer, and the fixed margin.
+    /// each (see [`reply_timeout`]).
     pub fn reply_timeout(&self, tx_bytes: usize, data_lengths: &[usize]) -> Duration {
-        let rx_bytes: usize = data_lengths
-            .iter()
-            .map(|length| STATUS_OVERHEAD_BYTES + length)
-            .sum();
-        let wire = self.wire_time(tx_bytes) + self.wire_time(rx_bytes) * 5 / 4;
-        let delays = Duration::from_micros(
-            u64::from(self.timing.return_delay_us) * data_lengths.len() as u64,
-        );
-        wire + delays + Duration::from_micros(u64::from(self.timing.margin_us))
+        reply_timeout(self.baud, &self.timing, tx_bytes, data_lengths)
     }
 
     fn io_error(&self, source: std::io::Error) -> DxlError {
@@ -552,6 +586,35 @@ mod tests {
         let text = error.to_string();
         assert!(text.contains("/dev/does-not-exist-dxl"), "{text}");
         assert!(matches!(error, DxlError::Open { .. }));
+    }
+
+    #[test]
+    fn timeouts_grow_with_packet_size_and_shrink_with_baud_rate() {
+        let timing = BusTiming {
+            retries: 0,
+            return_delay_us: 0,
+            margin_us: 0,
+        };
+        // Sync read of 16 x 10 bytes: 30 bytes out, 16 x 21 back (x 1.25).
+        let sixteen = [10usize; 16];
+        let at_4m = reply_timeout(4_000_000, &timing, 30, &sixteen);
+        assert_eq!(at_4m, Duration::from_micros(75 + 1050));
+        let at_1m = reply_timeout(1_000_000, &timing, 30, &sixteen);
+        assert_eq!(at_1m, at_4m * 4);
+        let with_delay = BusTiming {
+            return_delay_us: 500,
+            margin_us: 3000,
+            ..timing
+        };
+        let slow = reply_timeout(4_000_000, &with_delay, 30, &sixteen);
+        assert_eq!(slow, at_4m + Duration::from_micros(16 * 500 + 3000));
+        assert_eq!(wire_time(57_600, 10), Duration::from_nanos(1_736_111));
+    }
+
+    #[test]
+    fn ports_without_an_ftdi_latency_timer_report_none() {
+        assert_eq!(usb_latency_timer_ms("/dev/null"), None);
+        assert_eq!(usb_latency_timer_ms("/dev/does-not-exist"), None);
     }
 
     #[test]

@@ -667,6 +667,8 @@ pub struct Emulator {
     slave_path: PathBuf,
     control: EmulatorControl,
     parser: PacketParser,
+    /// When the simulated line has carried everything sent so far.
+    line_free_at: Instant,
 }
 
 impl Emulator {
@@ -729,6 +731,7 @@ impl Emulator {
                 shared: Arc::new(Mutex::new(shared)),
             },
             parser: PacketParser::new(),
+            line_free_at: now,
         })
     }
 
@@ -780,6 +783,20 @@ impl Emulator {
         line_baud: u32,
         arrived: Instant,
     ) -> Result<(), EmulatorError> {
+        let simulate = self.config.simulate_wire_time;
+        let wire = |bytes: usize| {
+            Duration::from_nanos(bytes as u64 * 10 * 1_000_000_000 / u64::from(line_baud.max(1)))
+        };
+        // The pty delivers at once what a real line carries byte by byte, and a packet can
+        // only start once the previous one and its answers have passed.
+        let instruction_bytes = packet.params.len() + crate::protocol::INSTRUCTION_OVERHEAD_BYTES;
+        let start = if simulate {
+            arrived.max(self.line_free_at)
+        } else {
+            arrived
+        };
+        let mut due = start + wire(instruction_bytes);
+        self.line_free_at = due;
         let replies = {
             let mut shared = self.control.lock();
             shared.advance_to(arrived);
@@ -792,18 +809,10 @@ impl Emulator {
             apply_reply_faults(&mut shared, &mut replies);
             replies
         };
-        if replies.is_empty() {
-            return Ok(());
-        }
-        let wire = |bytes: usize| {
-            Duration::from_nanos(bytes as u64 * 10 * 1_000_000_000 / u64::from(line_baud.max(1)))
-        };
-        // On a real line the instruction ends arriving one packet time after its start.
-        let instruction_bytes = packet.params.len() + crate::protocol::INSTRUCTION_OVERHEAD_BYTES;
-        let mut due = arrived + wire(instruction_bytes);
         for reply in replies {
-            if self.config.simulate_wire_time {
+            if simulate {
                 due += reply.return_delay + wire(reply.bytes.len());
+                self.line_free_at = due;
                 wait_until(due);
             }
             match self.master.write_all(&reply.bytes) {

@@ -19,7 +19,9 @@ mod error;
 pub mod hand;
 pub mod protocol;
 
-pub use bus::{BusStats, BusTiming, DynamixelBus, MotorData, PingReply};
+pub use bus::{
+    BusStats, BusTiming, DynamixelBus, MotorData, PingReply, reply_timeout, usb_latency_timer_ms,
+};
 pub use emulator::{
     Emulator, EmulatorConfig, EmulatorControl, EmulatorError, EmulatorHandle, EmulatorStats,
     FaultConfig, MotionModel, MotorSnapshot, parse_id_list, run_emulator,
