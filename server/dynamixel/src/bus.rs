@@ -283,16 +283,7 @@ impl DynamixelBus {
             if now >= deadline {
                 break;
             }
-            self.port
-                .set_timeout(deadline - now)
-                .map_err(|source| self.io_error(source.into()))?;
-            match self.port.read(&mut buffer) {
-                Ok(0) => {}
-                Ok(count) => self.parser.push(&buffer[..count]),
-                Err(error) if error.kind() == ErrorKind::TimedOut => {}
-                Err(error) if error.kind() == ErrorKind::Interrupted => {}
-                Err(error) => return Err(self.io_error(error)),
-            }
+            self.read_some(deadline - now, &mut buffer)?;
         }
         self.stats.corrupt_replies += u64::from(corrupt);
         if missing > 0 {
@@ -312,6 +303,14 @@ impl DynamixelBus {
         expected: &[(u8, usize)],
         encode: &EncodeFor<'_>,
     ) -> Result<Vec<StatusPacket>, DxlError> {
+        // Answers are told apart by id only.
+        for (index, (id, _)) in expected.iter().enumerate() {
+            if expected[..index].iter().any(|(other, _)| other == id) {
+                return Err(DxlError::Config(format!(
+                    "motor {id} appears twice in one request"
+                )));
+            }
+        }
         let mut answers: Vec<Option<StatusPacket>> = vec![None; expected.len()];
         let mut corrupt_total = 0;
         let mut last_timeout = Duration::ZERO;
@@ -534,6 +533,53 @@ impl DynamixelBus {
             Request::BulkRead { reads: &subset }.encode(out)
         })?;
         Ok(answers.into_iter().map(into_motor_data).collect())
+    }
+
+    /// Pings every motor on the bus at once (broadcast ping) and collects the answers that
+    /// arrive within the time 253 motors would take. For finding motors, not per tick.
+    pub fn broadcast_ping(&mut self) -> Result<Vec<PingReply>, DxlError> {
+        self.send(&Request::Ping { id: BROADCAST_ID })?;
+        let every_id = [3usize; crate::protocol::MAX_MOTOR_ID as usize + 1];
+        let deadline = Instant::now() + self.reply_timeout(self.tx.len(), &every_id);
+        let mut replies: Vec<PingReply> = Vec::new();
+        let mut buffer = [0u8; 512];
+        loop {
+            while let Some(result) = self.parser.next_packet() {
+                let Some(status) = result.ok().and_then(|packet| packet.into_status()) else {
+                    self.stats.corrupt_replies += 1;
+                    continue;
+                };
+                if status.data.len() == 3 && !replies.iter().any(|reply| reply.id == status.id) {
+                    self.stats.replies_received += 1;
+                    replies.push(PingReply {
+                        id: status.id,
+                        model_number: u16::from_le_bytes([status.data[0], status.data[1]]),
+                        firmware_version: status.data[2],
+                        alert: status.error.alert(),
+                    });
+                }
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                break;
+            }
+            self.read_some(deadline - now, &mut buffer)?;
+        }
+        replies.sort_by_key(|reply| reply.id);
+        Ok(replies)
+    }
+
+    /// Waits up to `timeout` for bytes and feeds them to the parser.
+    fn read_some(&mut self, timeout: Duration, buffer: &mut [u8]) -> Result<(), DxlError> {
+        self.port
+            .set_timeout(timeout)
+            .map_err(|source| self.io_error(source.into()))?;
+        match self.port.read(buffer) {
+            Ok(count) => self.parser.push(&buffer[..count]),
+            Err(error) if matches!(error.kind(), ErrorKind::TimedOut | ErrorKind::Interrupted) => {}
+            Err(error) => return Err(self.io_error(error)),
+        }
+        Ok(())
     }
 
     /// Pings every motor of `ids`; returns the answers, and the ids that stayed silent.

@@ -66,6 +66,9 @@ pub struct FaultConfig {
     pub reply_crc_error_rate: f64,
     /// Fraction of status packets not sent at all (0..1).
     pub missing_reply_rate: f64,
+    /// Fraction of status packets preceded by 1..8 bytes of line noise (0..1), some of them
+    /// header fragments, to exercise the client's resynchronisation.
+    pub noise_rate: f64,
     /// `(id, bits)`: motors that start with these hardware error bits (address 70) set,
     /// torque off and the alert bit in every answer, until rebooted.
     pub hardware_errors: Vec<(u8, u8)>,
@@ -99,6 +102,16 @@ pub struct EmulatorConfig {
 }
 
 impl EmulatorConfig {
+    /// The configuration behind `pptac dxl-emulator --link PATH --baud BAUD --ids LIST`:
+    /// [`EmulatorConfig::hand`] with that baud rate and those ids (see [`parse_id_list`]).
+    pub fn for_cli(link: impl Into<PathBuf>, baud: u32, ids: &str) -> Result<Self, EmulatorError> {
+        Ok(Self {
+            baud,
+            ids: parse_id_list(ids)?,
+            ..Self::hand(link)
+        })
+    }
+
     /// The PP-Tac hand: ids 1..16 at 4 Mbps, no faults, wire time simulated.
     pub fn hand(link: impl Into<PathBuf>) -> Self {
         Self {
@@ -209,8 +222,10 @@ pub struct EmulatorStats {
     pub replies_sent: u64,
     /// Status packets sent with a corrupted CRC (injected).
     pub replies_corrupted: u64,
-    /// Status packets withheld (injected, or dead motor).
+    /// Status packets withheld (injected).
     pub replies_dropped: u64,
+    /// Status packets sent after injected line noise.
+    pub noisy_replies: u64,
 }
 
 #[derive(Clone)]
@@ -543,6 +558,7 @@ struct Shared {
     dead: Vec<u8>,
     reply_crc_error_rate: f64,
     missing_reply_rate: f64,
+    noise_rate: f64,
     rng_state: u64,
     stats: EmulatorStats,
     motion: MotionModel,
@@ -716,6 +732,7 @@ impl Emulator {
             dead: config.faults.dead_ids.clone(),
             reply_crc_error_rate: config.faults.reply_crc_error_rate,
             missing_reply_rate: config.faults.missing_reply_rate,
+            noise_rate: config.faults.noise_rate,
             rng_state: config.faults.seed,
             stats: EmulatorStats::default(),
             motion: config.motion,
@@ -881,6 +898,15 @@ fn apply_reply_faults(shared: &mut Shared, replies: &mut Vec<Reply>) {
         if shared.missing_reply_rate > 0.0 && shared.dice() < shared.missing_reply_rate {
             shared.stats.replies_dropped += 1;
             continue;
+        }
+        if shared.noise_rate > 0.0 && shared.dice() < shared.noise_rate {
+            let count = 1 + (shared.dice() * 8.0) as usize;
+            let mut noise: Vec<u8> = (0..count)
+                .map(|_| [0xFF, 0xFD, 0x00, 0x55, 0x13][(shared.dice() * 5.0) as usize % 5])
+                .collect();
+            noise.extend_from_slice(&reply.bytes);
+            reply.bytes = noise;
+            shared.stats.noisy_replies += 1;
         }
         if shared.reply_crc_error_rate > 0.0 && shared.dice() < shared.reply_crc_error_rate {
             if let Some(last) = reply.bytes.last_mut() {

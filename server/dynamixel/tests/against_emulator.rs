@@ -56,6 +56,13 @@ fn pings_all_sixteen_motors_and_names_a_missing_id() {
         replies.iter().map(|reply| reply.id).collect::<Vec<_>>(),
         IDS.to_vec()
     );
+    let scan = bus.broadcast_ping().unwrap();
+    assert_eq!(
+        scan.iter().map(|reply| reply.id).collect::<Vec<_>>(),
+        IDS.to_vec()
+    );
+    let duplicate = bus.sync_read(&[1, 2, 1], 132, 4).unwrap_err();
+    assert!(matches!(duplicate, DxlError::Config(_)), "{duplicate}");
     let error = bus.ping(17).unwrap_err();
     assert!(matches!(&error, DxlError::NoReply { ids, .. } if ids == &[17]));
     assert!(error.to_string().contains("motor 17"), "{error}");
@@ -129,7 +136,11 @@ fn refused_writes_report_the_motor_and_its_error() {
 
 #[test]
 fn hand_opens_configures_and_follows_goals_over_time() {
-    let emulator = emulator("follow", |_| {});
+    // Slow motors, so that "still moving" survives a loaded machine's scheduling delays.
+    let emulator = emulator("follow", |config| {
+        config.motion.time_constant_s = 0.15;
+        config.motion.max_speed_rad_s = 3.0;
+    });
     let config = DynamixelHandConfig {
         current_limit_ma: Some(900),
         ..hand_config(&emulator)
@@ -152,12 +163,12 @@ fn hand_opens_configures_and_follows_goals_over_time() {
     });
     hand.write_goal_positions(&goal).unwrap();
     // Half-way there after a few ticks, then settled.
-    std::thread::sleep(Duration::from_millis(20));
+    std::thread::sleep(Duration::from_millis(40));
     let early = hand.read_state().unwrap();
     assert!(early.torque_enabled);
     let moving = (0..JOINT_COUNT).filter(|&joint| early.velocity_rad_s[joint].abs() > 0.1);
     assert!(moving.count() >= 12, "{:?}", early.velocity_rad_s);
-    let deadline = Instant::now() + Duration::from_secs(2);
+    let deadline = Instant::now() + Duration::from_secs(4);
     let settled = loop {
         let state = hand.read_state().unwrap();
         let worst = (0..JOINT_COUNT)
@@ -276,15 +287,16 @@ fn hardware_error_is_reported_blocks_torque_and_clears_on_reboot() {
 }
 
 #[test]
-fn crc_errors_and_lost_replies_are_recovered_by_retries() {
+fn crc_errors_noise_and_lost_replies_are_recovered_by_retries() {
     let emulator = emulator("faults", |config| {
         config.faults.reply_crc_error_rate = 0.02;
         config.faults.missing_reply_rate = 0.01;
+        config.faults.noise_rate = 0.02;
         config.faults.seed = 7;
     });
     let config = DynamixelHandConfig {
         retries: 3,
-        timeout_margin_us: 5_000,
+        timeout_margin_us: 10_000,
         ..hand_config(&emulator)
     };
     let mut hand = DynamixelHand::open(config).unwrap();
