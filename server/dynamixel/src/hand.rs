@@ -194,6 +194,10 @@ impl DynamixelHand {
             hardware_error: [0; JOINT_COUNT],
             motor_torque_off: [true; JOINT_COUNT],
         };
+        // Answers to every instruction (a motor left at level 1 would not acknowledge
+        // writes, and every write would read as a silent motor). RAM: no torque change.
+        let level = ct::STATUS_RETURN_LEVEL;
+        hand.bus.sync_write_item(&ids, level, 2)?;
         hand.apply_eeprom_settings()?;
         hand.refresh_torque_and_errors()?;
         Ok(hand)

@@ -7,6 +7,7 @@ use std::time::{Duration, Instant};
 
 use pptac_devices::{DeviceError, HandBus, JOINT_COUNT, JOINTS};
 use pptac_dynamixel::control_table::{self as ct, HardwareError, OperatingMode};
+use pptac_dynamixel::protocol::BROADCAST_ID;
 use pptac_dynamixel::{
     BusTiming, DxlError, DynamixelBus, DynamixelHand, DynamixelHandConfig, EmulatorConfig,
     EmulatorHandle,
@@ -101,6 +102,48 @@ fn sync_write_then_sync_read_of_the_present_block() {
     assert_eq!(u16::from_le_bytes([bulk[0].data[0], bulk[0].data[1]]), 1200);
     let position = i32::from_le_bytes(bulk[1].data[..4].try_into().unwrap());
     assert!((position - goals[1]).abs() <= 1);
+}
+
+#[test]
+fn answers_take_their_wire_time_at_low_baud_rates() {
+    let emulator = emulator("slow", |config| config.baud = 57_600);
+    let mut bus = bus(&emulator, 57_600);
+    let start = Instant::now();
+    bus.ping(1).unwrap();
+    // 10 bytes out and 14 back at 10 bits a byte: 4.17 ms on a real line.
+    assert!(
+        start.elapsed() >= Duration::from_micros(4_166),
+        "{:?}",
+        start.elapsed()
+    );
+    let start = Instant::now();
+    bus.sync_read(&IDS, ct::PRESENT_BLOCK.address, ct::PRESENT_BLOCK.size)
+        .unwrap();
+    // 30 bytes out, 16 x 21 back: 63.5 ms.
+    assert!(
+        start.elapsed() >= Duration::from_micros(63_541),
+        "{:?}",
+        start.elapsed()
+    );
+}
+
+#[test]
+fn a_motor_left_at_status_return_level_one_is_set_back_to_two() {
+    let emulator = emulator("level", |_| {});
+    let mut bus = bus(&emulator, 4_000_000);
+    bus.write_item(BROADCAST_ID, ct::STATUS_RETURN_LEVEL, 1)
+        .unwrap();
+    let error = bus.write_item(2, ct::TORQUE_ENABLE, 0).unwrap_err();
+    assert!(matches!(error, DxlError::NoReply { .. }), "{error}");
+    drop(bus);
+    let mut hand = DynamixelHand::open(hand_config(&emulator)).unwrap();
+    hand.set_torque_enabled(true).unwrap();
+    assert_eq!(
+        hand.bus_mut()
+            .read_item(2, ct::STATUS_RETURN_LEVEL)
+            .unwrap(),
+        2
+    );
 }
 
 #[test]
