@@ -61,6 +61,9 @@ pub type IndentationField<'a> = &'a dyn Fn(&Point3<f64>, &Vector3<f64>) -> f64;
 /// Length of the shared table of Gaussian samples; longer than a frame, so that no noise
 /// pattern repeats inside one frame.
 const NOISE_TABLE_LEN: usize = 1 << 19;
+/// No-contact frames (reference plus noise) rendered once at start; a frame without contact
+/// is a copy of one of them, so that an idle simulated camera costs a memcpy.
+const IDLE_FRAME_COUNT: usize = 16;
 
 /// A table of standard normal samples shared by every simulated camera.
 #[derive(Debug)]
@@ -97,6 +100,7 @@ pub struct SensorOptics {
     noise_sigma: Vec<f32>,
     dome_pixels: Vec<DomePixel>,
     noise: Arc<NoiseTable>,
+    idle_frames: Vec<Vec<u8>>,
 }
 
 impl SensorOptics {
@@ -137,9 +141,23 @@ impl SensorOptics {
             });
             *value = reference_level(&params, &point, &camera_from_sensor, base_z_mm, texture);
         }
-        let noise_sigma = reference
+        let noise_sigma: Vec<f32> = reference
             .iter()
             .map(|&level| params.shot_noise_per_sqrt_level * f32::from(level).max(1.0).sqrt())
+            .collect();
+        let idle_frames = (0..IDLE_FRAME_COUNT)
+            .map(|_| {
+                let start = rng.random_range(0..NOISE_TABLE_LEN);
+                reference
+                    .iter()
+                    .zip(&noise_sigma)
+                    .enumerate()
+                    .map(|(index, (&level, &sigma))| {
+                        let noise = noise.0[(start + index) % NOISE_TABLE_LEN] * sigma;
+                        (f32::from(level) + noise).round().clamp(0.0, 255.0) as u8
+                    })
+                    .collect()
+            })
             .collect();
         Self {
             intrinsics,
@@ -150,6 +168,7 @@ impl SensorOptics {
             noise_sigma,
             dome_pixels,
             noise,
+            idle_frames,
         }
     }
 

@@ -1,0 +1,349 @@
+//! The lab file (`lab.toml`): which backend runs each device, and the lab's parameters.
+//!
+//! No file means the full simulated lab with defaults. Every table rejects unknown keys, so a
+//! typo fails at start with the key and its line instead of being silently ignored.
+
+use std::net::IpAddr;
+use std::path::Path;
+
+use pptac_sim::{SheetSpec, TerrainSpec};
+use serde::{Deserialize, Serialize};
+
+/// The whole lab file.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct LabConfig {
+    /// HTTP server settings.
+    pub server: ServerConfig,
+    /// Control-loop settings.
+    #[serde(rename = "loop")]
+    pub control_loop: LoopConfig,
+    /// The hand's motor bus.
+    pub hand: HandConfig,
+    /// The arm.
+    pub arm: ArmConfig,
+    /// The four tactile cameras.
+    pub cameras: CamerasConfig,
+    /// The simulated world (used by every `sim` backend).
+    pub sim: SimConfig,
+}
+
+/// HTTP server settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServerConfig {
+    /// Address to bind; 127.0.0.1 unless the lab decides otherwise.
+    #[schema(value_type = String)]
+    pub bind: IpAddr,
+    /// TCP port.
+    pub port: u16,
+    /// Bearer token for endpoints that move hardware. Unset: a fresh token is generated
+    /// and printed at start.
+    #[serde(skip_serializing)]
+    pub token: Option<String>,
+    /// Highest state rate a WebSocket client may ask for, Hz.
+    pub max_ws_rate_hz: f64,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        Self {
+            bind: IpAddr::from([127, 0, 0, 1]),
+            port: 8080,
+            token: None,
+            max_ws_rate_hz: 120.0,
+        }
+    }
+}
+
+/// Control-loop settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct LoopConfig {
+    /// Tick rate, Hz (the R-Tac cameras run at up to 120 Hz).
+    pub rate_hz: f64,
+    /// Run the simulated lab faster than real time (no sleeping between ticks). Only
+    /// allowed when every device is simulated.
+    pub faster_than_real_time: bool,
+}
+
+impl Default for LoopConfig {
+    fn default() -> Self {
+        Self {
+            rate_hz: 120.0,
+            faster_than_real_time: false,
+        }
+    }
+}
+
+/// Which driver runs the hand.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(tag = "backend", rename_all = "snake_case", deny_unknown_fields)]
+pub enum HandConfig {
+    /// The simulated hand.
+    #[default]
+    Sim,
+    /// Dynamixel motors on a serial port (U2D2).
+    Dynamixel {
+        /// Serial port, e.g. `/dev/ttyUSB0` or `/dev/serial/by-id/...`.
+        port: String,
+        /// Baud rate, bit/s.
+        #[serde(default = "default_dynamixel_baud")]
+        baud: u32,
+    },
+}
+
+fn default_dynamixel_baud() -> u32 {
+    4_000_000
+}
+
+/// Which driver runs the arm.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(tag = "backend", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ArmConfig {
+    /// The simulated arm.
+    #[default]
+    Sim,
+    /// A Franka Research 3 over FCI.
+    Franka {
+        /// The robot's address.
+        address: String,
+    },
+}
+
+/// The four cameras, one table each.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct CamerasConfig {
+    /// Thumb sensor camera.
+    pub thumb: CameraConfig,
+    /// Index sensor camera.
+    pub index: CameraConfig,
+    /// Middle sensor camera.
+    pub middle: CameraConfig,
+    /// Ring sensor camera.
+    pub ring: CameraConfig,
+}
+
+impl CamerasConfig {
+    /// The config of each camera, in `Finger::ALL` order.
+    pub fn in_sensor_order(&self) -> [&CameraConfig; 4] {
+        [&self.thumb, &self.index, &self.middle, &self.ring]
+    }
+}
+
+/// Which driver runs one camera.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(tag = "backend", rename_all = "snake_case", deny_unknown_fields)]
+pub enum CameraConfig {
+    /// The simulated R-Tac camera.
+    #[default]
+    Sim,
+    /// A V4L2 camera.
+    V4l2 {
+        /// Device path (`/dev/video0`) or the camera's name or serial.
+        device: String,
+    },
+}
+
+/// The simulated world.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimConfig {
+    /// Terrain under the sheet.
+    #[schema(value_type = Object)]
+    pub terrain: TerrainSpec,
+    /// The sheet to pick up.
+    #[schema(value_type = Object)]
+    pub sheet: SheetSpec,
+    /// Seed of the sim's noise.
+    pub seed: u64,
+    /// Simulated camera frame rate, Hz.
+    pub camera_rate_hz: f64,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        Self {
+            terrain: TerrainSpec::Plane,
+            sheet: SheetSpec::default(),
+            seed: 1,
+            camera_rate_hz: 120.0,
+        }
+    }
+}
+
+/// A lab file that could not be used.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("cannot read lab file {path}: {source}")]
+    Read {
+        /// The file.
+        path: String,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The TOML is malformed or a key is unknown or of the wrong type (the message names
+    /// the key, line and column).
+    #[error("invalid lab file {path}: {message}")]
+    Parse {
+        /// The file.
+        path: String,
+        /// The parser's message, with line, column and key.
+        message: String,
+    },
+    /// A value is out of range.
+    #[error("invalid lab file {path}: {message}")]
+    Invalid {
+        /// The file.
+        path: String,
+        /// Which field and why.
+        message: String,
+    },
+}
+
+impl LabConfig {
+    /// Reads and checks a lab file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let shown = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: shown.clone(),
+            source,
+        })?;
+        Self::parse(&text, &shown)
+    }
+
+    /// Parses and checks lab-file text; `origin` names it in errors.
+    pub fn parse(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        let config: LabConfig = toml::from_str(text).map_err(|error| ConfigError::Parse {
+            path: origin.to_owned(),
+            message: error.to_string(),
+        })?;
+        config.validate().map_err(|message| ConfigError::Invalid {
+            path: origin.to_owned(),
+            message,
+        })?;
+        Ok(config)
+    }
+
+    /// Checks ranges and combinations, naming the field at fault.
+    pub fn validate(&self) -> Result<(), String> {
+        let rate = self.control_loop.rate_hz;
+        if !(1.0..=1000.0).contains(&rate) {
+            return Err(format!(
+                "loop.rate_hz must be within 1..=1000 Hz, got {rate}"
+            ));
+        }
+        if !(1.0..=1000.0).contains(&self.server.max_ws_rate_hz) {
+            return Err(format!(
+                "server.max_ws_rate_hz must be within 1..=1000 Hz, got {}",
+                self.server.max_ws_rate_hz
+            ));
+        }
+        if !(1.0..=240.0).contains(&self.sim.camera_rate_hz) {
+            return Err(format!(
+                "sim.camera_rate_hz must be within 1..=240 Hz, got {}",
+                self.sim.camera_rate_hz
+            ));
+        }
+        if let Some(token) = &self.server.token
+            && token.len() < 8
+        {
+            return Err("server.token must be at least 8 characters".to_owned());
+        }
+        self.sim
+            .terrain
+            .validate()
+            .map_err(|message| format!("sim.{message}"))?;
+        self.sim
+            .sheet
+            .validate()
+            .map_err(|message| format!("sim.{message}"))?;
+        if self.control_loop.faster_than_real_time && !self.all_simulated() {
+            return Err(
+                "loop.faster_than_real_time needs every device on the `sim` backend".to_owned(),
+            );
+        }
+        Ok(())
+    }
+
+    /// Whether every device runs on its simulated twin.
+    pub fn all_simulated(&self) -> bool {
+        self.hand == HandConfig::Sim
+            && self.arm == ArmConfig::Sim
+            && self
+                .cameras
+                .in_sensor_order()
+                .iter()
+                .all(|camera| **camera == CameraConfig::Sim)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn empty_file_is_the_simulated_lab() {
+        let config = LabConfig::parse("", "lab.toml").unwrap();
+        assert!(config.all_simulated());
+        assert_eq!(config.server.bind, IpAddr::from([127, 0, 0, 1]));
+        assert_eq!(config.control_loop.rate_hz, 120.0);
+    }
+
+    #[test]
+    fn real_devices_parse() {
+        let text = r#"
+            [hand]
+            backend = "dynamixel"
+            port = "/dev/ttyUSB0"
+            [arm]
+            backend = "franka"
+            address = "172.16.0.2"
+            [cameras.index]
+            backend = "v4l2"
+            device = "/dev/video2"
+            [sim.terrain]
+            kind = "book"
+        "#;
+        let config = LabConfig::parse(text, "lab.toml").unwrap();
+        assert_eq!(
+            config.hand,
+            HandConfig::Dynamixel {
+                port: "/dev/ttyUSB0".into(),
+                baud: 4_000_000
+            }
+        );
+        assert_eq!(
+            config.cameras.index,
+            CameraConfig::V4l2 {
+                device: "/dev/video2".into()
+            }
+        );
+        assert_eq!(config.cameras.thumb, CameraConfig::Sim);
+        assert!(!config.all_simulated());
+    }
+
+    #[test]
+    fn unknown_key_is_named_with_its_line() {
+        let error = LabConfig::parse("[loop]\nrate_hz = 100\nrat_hz = 3\n", "lab.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("rat_hz"), "{error}");
+        assert!(error.contains("line 3"), "{error}");
+    }
+
+    #[test]
+    fn out_of_range_value_is_named() {
+        let error = LabConfig::parse("[loop]\nrate_hz = 5000\n", "lab.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("loop.rate_hz"), "{error}");
+        let error = LabConfig::parse("[sim.sheet]\nlayers = 0\n", "lab.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("sim.sheet.layers"), "{error}");
+    }
+}

@@ -1,0 +1,90 @@
+//! Builds the lab's devices from the lab file: the simulated twin or the real driver of each.
+
+use std::sync::Arc;
+
+use anyhow::{Context, bail};
+use pptac_devices::{Arm, Finger, HandBus, LabClock, TactileCamera};
+use pptac_sim::{PlaceholderHand, READY_POSE_RAD, SimLab, SimLabConfig};
+
+use crate::config::{ArmConfig, CameraConfig, HandConfig, LabConfig};
+use crate::control::LabDevices;
+
+/// The devices and, when any device is simulated, the simulated world behind them.
+pub struct Lab {
+    /// Devices for the control loop.
+    pub devices: LabDevices,
+    /// The lab clock.
+    pub clock: Arc<LabClock>,
+    /// The simulated lab, present whenever one device or more is simulated.
+    pub sim: Option<Arc<SimLab>>,
+}
+
+/// Opens every device named in the config. A real device that cannot be opened fails the
+/// start with its name and the reason.
+pub fn build(config: &LabConfig) -> anyhow::Result<Lab> {
+    let clock = Arc::new(if config.control_loop.faster_than_real_time {
+        LabClock::stepped()
+    } else {
+        LabClock::wall()
+    });
+    let needs_sim = config.hand == HandConfig::Sim
+        || config.arm == ArmConfig::Sim
+        || config
+            .cameras
+            .in_sensor_order()
+            .iter()
+            .any(|camera| **camera == CameraConfig::Sim);
+    let sim = needs_sim.then(|| {
+        let sim_config = SimLabConfig {
+            terrain: config.sim.terrain.clone(),
+            sheet: config.sim.sheet.clone(),
+            seed: config.sim.seed,
+            camera_rate_hz: config.sim.camera_rate_hz,
+            ..SimLabConfig::default()
+        };
+        Arc::new(SimLab::new(
+            &sim_config,
+            clock.clone(),
+            Arc::new(PlaceholderHand::default()),
+        ))
+    });
+    let sim_lab = || {
+        sim.as_ref()
+            .context("internal: simulated device without a simulated lab")
+    };
+
+    let (hand, initial_goal_rad): (Box<dyn HandBus>, _) = match &config.hand {
+        HandConfig::Sim => (Box::new(sim_lab()?.hand()), Some(READY_POSE_RAD)),
+        HandConfig::Dynamixel { port, .. } => {
+            bail!("hand: the dynamixel backend ({port}) is not part of this build yet")
+        }
+    };
+    let arm: Box<dyn Arm> = match &config.arm {
+        ArmConfig::Sim => Box::new(sim_lab()?.arm()),
+        ArmConfig::Franka { address } => {
+            bail!("arm: the franka backend ({address}) is not part of this build yet")
+        }
+    };
+    let mut cameras: Vec<Box<dyn TactileCamera>> = Vec::with_capacity(4);
+    for (finger, camera) in Finger::ALL
+        .into_iter()
+        .zip(config.cameras.in_sensor_order())
+    {
+        match camera {
+            CameraConfig::Sim => cameras.push(Box::new(sim_lab()?.camera(finger))),
+            CameraConfig::V4l2 { device } => {
+                bail!("camera {finger}: the v4l2 backend ({device}) is not part of this build yet")
+            }
+        }
+    }
+    Ok(Lab {
+        devices: LabDevices {
+            cameras,
+            hand,
+            arm,
+            initial_goal_rad,
+        },
+        clock,
+        sim,
+    })
+}

@@ -1,0 +1,12 @@
+//! The PP-Tac Console server: lab config, device composition, the control loop, controllers,
+//! the tactile pipeline and the REST/WebSocket API. The `pptac` binary is a thin CLI over it.
+
+pub mod api;
+pub mod bench;
+pub mod config;
+pub mod control;
+pub mod controller;
+pub mod lab;
+pub mod serve;
+pub mod state;
+pub mod tactile;

@@ -1,0 +1,70 @@
+//! `pptac`: the PP-Tac Console lab server and its tools.
+
+use std::net::IpAddr;
+use std::path::PathBuf;
+
+use clap::{Parser, Subcommand};
+use pptac::{bench, serve};
+
+/// PP-Tac Console: runs the tactile dexterous-hand lab (R-Tac sensors, 16-DoF hand, FR3 arm),
+/// simulated by default, and serves its dashboard and REST/WebSocket API.
+#[derive(Debug, Parser)]
+#[command(name = "pptac", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Start the lab server: devices, control loop, API and dashboard.
+    Serve(ServeArgs),
+    /// Measure the lab's performance and print the figures.
+    Bench {
+        #[command(subcommand)]
+        what: bench::BenchCommand,
+    },
+}
+
+/// Options of `pptac serve`.
+#[derive(Debug, clap::Args)]
+struct ServeArgs {
+    /// Lab file choosing each device's backend (`sim` or a real driver). Without one, the
+    /// whole lab is simulated.
+    #[arg(long, value_name = "lab.toml")]
+    config: Option<PathBuf>,
+    /// Data folder for calibrations, wizard sessions, recordings and results; created on
+    /// first start. Default: $XDG_DATA_HOME/pptac or ~/.local/share/pptac.
+    #[arg(long, value_name = "DIR")]
+    data: Option<PathBuf>,
+    /// Address to bind (overrides the lab file; default 127.0.0.1).
+    #[arg(long, value_name = "ADDR")]
+    bind: Option<IpAddr>,
+    /// TCP port (overrides the lab file; default 8080; 0 picks a free one).
+    #[arg(long, value_name = "N")]
+    port: Option<u16>,
+    /// Folder of the web front end's files (default: web/dist if built, else web/static).
+    #[arg(long, value_name = "DIR")]
+    static_dir: Option<PathBuf>,
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info,tower_http=warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Serve(args) => serve::run(serve::ServeOptions {
+            config: args.config,
+            data: args.data,
+            bind: args.bind,
+            port: args.port,
+            static_dir: args.static_dir,
+        }),
+        Command::Bench { what } => bench::run(what),
+    }
+}

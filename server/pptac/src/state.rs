@@ -1,0 +1,148 @@
+//! The lab's published state: what `/api/state` and the WebSocket send.
+//!
+//! These are wire types (plain arrays, units in every field name) so that scripts in any
+//! language read them without knowing nalgebra; the control loop fills them once per tick.
+
+use serde::Serialize;
+use utoipa::ToSchema;
+
+/// Everything a client sees of the lab at one tick.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct LabSnapshot {
+    /// Control-loop tick counter.
+    pub tick: u64,
+    /// Lab time of this tick, seconds.
+    pub time_s: f64,
+    /// Whether the e-stop is engaged (torque off, arm stopped, controllers idle).
+    pub estop: bool,
+    /// The 16 hand joints in bus order.
+    pub joints: Vec<JointReading>,
+    /// Whether the hand's motors have torque.
+    pub torque_enabled: bool,
+    /// The arm and wrist.
+    pub arm: ArmReading,
+    /// The four tactile sensors in order thumb, index, middle, ring.
+    pub sensors: Vec<SensorReading>,
+    /// The active controller.
+    pub controller: ControllerReading,
+    /// Control-loop timing.
+    #[serde(rename = "loop")]
+    pub loop_timing: LoopTiming,
+    /// Every device and its health.
+    pub devices: Vec<DeviceReading>,
+}
+
+/// One hand joint.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct JointReading {
+    /// Joint name, e.g. `index_mcp2`.
+    pub name: &'static str,
+    /// Present position, rad.
+    pub position_rad: f64,
+    /// Present velocity, rad/s.
+    pub velocity_rad_s: f64,
+    /// Present current, mA.
+    pub current_ma: f64,
+    /// Goal position last sent, rad.
+    pub goal_rad: f64,
+    /// Hardware error status byte (0 = none).
+    pub hardware_error: u8,
+}
+
+/// The arm's state.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct ArmReading {
+    /// Measured wrist position, world frame, metres.
+    pub wrist_position_m: [f64; 3],
+    /// Measured wrist orientation, unit quaternion (w, x, y, z).
+    pub wrist_orientation_wxyz: [f64; 4],
+    /// Commanded wrist position, metres.
+    pub commanded_position_m: [f64; 3],
+    /// Commanded wrist orientation (w, x, y, z).
+    pub commanded_orientation_wxyz: [f64; 4],
+    /// Whether the arm is stopped.
+    pub stopped: bool,
+    /// Active faults, e.g. `cartesian_reflex`.
+    pub faults: Vec<String>,
+}
+
+/// One tactile sensor's latest reading.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct SensorReading {
+    /// Sensor name: `thumb`, `index`, `middle` or `ring`.
+    pub sensor: &'static str,
+    /// Deformation depth d_tac (robust maximum indentation), mm.
+    pub deformation_depth_mm: f64,
+    /// Contact force, N (linear in d_tac).
+    pub force_n: f64,
+    /// Whether the fingertip is in contact.
+    pub contact: bool,
+    /// Contact area, mm^2.
+    pub contact_area_mm2: f64,
+    /// Sequence number of the frame these come from.
+    pub frame_sequence: u64,
+    /// When that frame was captured, lab seconds.
+    pub captured_at_s: f64,
+    /// Frames per second received over the last second.
+    pub frame_rate_hz: f64,
+    /// Whether a calibration file is in use (otherwise a default sensor model).
+    pub calibrated: bool,
+}
+
+/// The controller's state.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct ControllerReading {
+    /// Controller name, e.g. `hold`.
+    pub name: String,
+    /// Its phase, e.g. `holding`, `idle (e-stop)`.
+    pub phase: String,
+}
+
+/// Control-loop timing over the last few seconds.
+#[derive(Debug, Clone, Default, Serialize, ToSchema)]
+pub struct LoopTiming {
+    /// Configured rate, Hz.
+    pub rate_hz: f64,
+    /// Ticks since start.
+    pub ticks: u64,
+    /// Median tick period, ms.
+    pub period_p50_ms: f64,
+    /// 99th-percentile tick period, ms.
+    pub period_p99_ms: f64,
+    /// Longest tick period, ms.
+    pub period_max_ms: f64,
+    /// 99th percentile of |period - nominal period|, ms.
+    pub jitter_p99_ms: f64,
+    /// Median time spent working within a tick, ms.
+    pub work_p50_ms: f64,
+    /// Longest time spent working within a tick, ms.
+    pub work_max_ms: f64,
+    /// Ticks whose work took longer than the period, since start.
+    pub overruns: u64,
+}
+
+/// Health of one device.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct DeviceReading {
+    /// `hand`, `arm`, or `camera:<sensor>`.
+    pub device: String,
+    /// Backend name (`sim`, `dynamixel`, ...).
+    pub backend: String,
+    /// Where it is connected.
+    pub address: String,
+    /// `ok` or `lost`.
+    pub status: &'static str,
+    /// Last error while lost.
+    pub error: Option<String>,
+}
+
+/// Something that happened, pushed to every WebSocket client and kept in a short log.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct LabEvent {
+    /// Lab time, seconds.
+    pub time_s: f64,
+    /// `estop`, `estop_released`, `device_lost`, `device_restored`, `controller`, `config`.
+    pub kind: &'static str,
+    /// Human-readable detail.
+    pub detail: String,
+}
