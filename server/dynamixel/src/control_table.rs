@@ -33,22 +33,46 @@ pub const RETURN_DELAY_TIME: Item = item(9, 1);
 pub const DRIVE_MODE: Item = item(10, 1);
 /// Operating mode (RW, EEPROM), see [`OperatingMode`].
 pub const OPERATING_MODE: Item = item(11, 1);
+/// Secondary (group) id, 255 = none (RW, EEPROM).
+pub const SECONDARY_ID: Item = item(12, 1);
+/// Protocol type, 2 = Protocol 2.0 (RW, EEPROM).
+pub const PROTOCOL_TYPE: Item = item(13, 1);
+/// Moving threshold, velocity units (RW, EEPROM).
+pub const MOVING_THRESHOLD: Item = item(24, 4);
+/// Temperature limit, deg C (RW, EEPROM).
+pub const TEMPERATURE_LIMIT: Item = item(31, 1);
+/// Maximum input voltage, 0.1 V (RW, EEPROM).
+pub const MAX_VOLTAGE_LIMIT: Item = item(32, 2);
+/// Minimum input voltage, 0.1 V (RW, EEPROM).
+pub const MIN_VOLTAGE_LIMIT: Item = item(34, 2);
+/// PWM limit (RW, EEPROM).
+pub const PWM_LIMIT: Item = item(36, 2);
 /// Current limit, mA (RW, EEPROM).
 pub const CURRENT_LIMIT: Item = item(38, 2);
+/// Velocity limit, velocity units (RW, EEPROM).
+pub const VELOCITY_LIMIT: Item = item(44, 4);
 /// Maximum position limit, ticks (RW, EEPROM).
 pub const MAX_POSITION_LIMIT: Item = item(48, 4);
 /// Minimum position limit, ticks (RW, EEPROM).
 pub const MIN_POSITION_LIMIT: Item = item(52, 4);
+/// Hardware errors that switch the motor off (RW, EEPROM).
+pub const SHUTDOWN: Item = item(63, 1);
 /// Torque enable, 0 or 1 (RW, RAM).
 pub const TORQUE_ENABLE: Item = item(64, 1);
 /// Status return level (RW, RAM): 2 = answer every instruction.
 pub const STATUS_RETURN_LEVEL: Item = item(68, 1);
+/// 1 while a reg write waits for its action (R, RAM).
+pub const REGISTERED_INSTRUCTION: Item = item(69, 1);
 /// Hardware error status bits (R, RAM), see [`HardwareError`].
 pub const HARDWARE_ERROR_STATUS: Item = item(70, 1);
+/// Position P gain (RW, RAM).
+pub const POSITION_P_GAIN: Item = item(84, 2);
 /// Goal current, mA (RW, RAM).
 pub const GOAL_CURRENT: Item = item(102, 2);
 /// Goal position, ticks (RW, RAM).
 pub const GOAL_POSITION: Item = item(116, 4);
+/// Milliseconds modulo 32768 (R, RAM).
+pub const REALTIME_TICK: Item = item(120, 2);
 /// Moving flag (R, RAM).
 pub const MOVING: Item = item(122, 1);
 /// Present current, mA, signed 16 bit (R, RAM).

@@ -298,6 +298,8 @@ impl Motor {
             registered: None,
             reboots: 0,
         };
+        // X-series factory values (limits not all checked against the XC330-M288-T sheet),
+        // except those the configuration sets.
         motor.set(ct::MODEL_NUMBER, u32::from(config.model_number));
         motor.set(ct::FIRMWARE_VERSION, u32::from(config.firmware_version));
         motor.set(ct::ID, u32::from(id));
@@ -307,48 +309,18 @@ impl Motor {
         );
         motor.set(ct::RETURN_DELAY_TIME, u32::from(config.return_delay_time));
         motor.set(ct::OPERATING_MODE, ct::OperatingMode::Position as u32);
-        motor.table[12] = 255; // secondary id: none
-        motor.table[13] = 2; // protocol 2.0
-        motor.set(
-            ct::Item {
-                address: 24,
-                size: 4,
-            },
-            10,
-        ); // moving threshold
-        motor.table[31] = 70; // temperature limit, deg C
-        motor.set(
-            ct::Item {
-                address: 32,
-                size: 2,
-            },
-            70,
-        ); // max voltage, 0.1 V
-        motor.set(
-            ct::Item {
-                address: 34,
-                size: 2,
-            },
-            35,
-        ); // min voltage, 0.1 V
-        motor.set(
-            ct::Item {
-                address: 36,
-                size: 2,
-            },
-            885,
-        ); // PWM limit
+        motor.set(ct::SECONDARY_ID, 255);
+        motor.set(ct::PROTOCOL_TYPE, 2);
+        motor.set(ct::MOVING_THRESHOLD, 10);
+        motor.set(ct::TEMPERATURE_LIMIT, 70);
+        motor.set(ct::MAX_VOLTAGE_LIMIT, 70);
+        motor.set(ct::MIN_VOLTAGE_LIMIT, 35);
+        motor.set(ct::PWM_LIMIT, 885);
         motor.set(ct::CURRENT_LIMIT, 1750);
-        motor.set(
-            ct::Item {
-                address: 44,
-                size: 4,
-            },
-            445,
-        ); // velocity limit
+        motor.set(ct::VELOCITY_LIMIT, 445);
         motor.set(ct::MAX_POSITION_LIMIT, 4095);
         motor.set(ct::MIN_POSITION_LIMIT, 0);
-        motor.table[63] = 0x34; // shutdown on overheating, electrical shock, overload
+        motor.set(ct::SHUTDOWN, 0x34); // overheating, electrical shock, overload
         motor.reset_ram();
         motor
     }
@@ -359,13 +331,7 @@ impl Motor {
             *byte = 0;
         }
         self.set(ct::STATUS_RETURN_LEVEL, 2);
-        self.set(
-            ct::Item {
-                address: 84,
-                size: 2,
-            },
-            400,
-        ); // position P gain
+        self.set(ct::POSITION_P_GAIN, 400);
         let limit = self.get(ct::CURRENT_LIMIT);
         self.set(ct::GOAL_CURRENT, limit);
         self.set(ct::GOAL_POSITION, self.position_ticks.round() as i32 as u32);
@@ -457,26 +423,16 @@ impl Motor {
     /// Copies the simulated state into the present-value items.
     fn refresh_present(&mut self, since_start: Duration) {
         let tick_ms = (since_start.as_millis() % 32_768) as u32;
-        self.set(
-            ct::Item {
-                address: 120,
-                size: 2,
-            },
-            tick_ms,
-        );
-        let moving = self.velocity_ticks_s.abs()
-            > f64::from(self.get(ct::Item {
-                address: 24,
-                size: 4,
-            })) * 0.229
-                / 60.0
-                * 4096.0;
+        self.set(ct::REALTIME_TICK, tick_ms);
+        // Moving threshold (address 24) is in velocity units, like present velocity.
+        let velocity_units = ct::rad_s_to_velocity(self.velocity_ticks_s * ct::RAD_PER_TICK);
+        let threshold = self.get(ct::MOVING_THRESHOLD) as i32;
+        let moving = velocity_units.abs() > threshold;
         self.set(ct::MOVING, u32::from(moving));
         self.set(
             ct::PRESENT_CURRENT,
             u32::from(self.current_ma.round() as i16 as u16),
         );
-        let velocity_units = ct::rad_s_to_velocity(self.velocity_ticks_s * ct::RAD_PER_TICK);
         self.set(ct::PRESENT_VELOCITY, velocity_units as u32);
         self.set(
             ct::PRESENT_POSITION,
@@ -1017,7 +973,7 @@ fn execute(shared: &mut Shared, packet: &RawPacket, line_baud: u32, now: Instant
                     motor.write(address, data)
                 } else {
                     motor.registered = Some((address, data.to_vec()));
-                    motor.table[69] = 1;
+                    motor.set(ct::REGISTERED_INSTRUCTION, 1);
                     0
                 };
                 if answers(motor, false) {
@@ -1033,7 +989,7 @@ fn execute(shared: &mut Shared, packet: &RawPacket, line_baud: u32, now: Instant
             {
                 let code = match motor.registered.take() {
                     Some((address, data)) => {
-                        motor.table[69] = 0;
+                        motor.set(ct::REGISTERED_INSTRUCTION, 0);
                         motor.write(address, &data)
                     }
                     None => StatusError::INSTRUCTION_ERROR,
@@ -1266,6 +1222,6 @@ mod tests {
         assert_eq!(motor.write(64, &[1]), 0);
         assert_eq!(motor.write(11, &[3]), StatusError::ACCESS_ERROR);
         assert_eq!(motor.write(132, &[0, 0, 0, 0]), StatusError::ACCESS_ERROR);
-        assert_eq!(motor.table[11], 5);
+        assert_eq!(motor.get(ct::OPERATING_MODE), 5);
     }
 }
