@@ -4,7 +4,8 @@ what it saw as one JSON object on stdout.
 
 Used by server/dynamixel/tests/sdk.rs against the emulator, to check that the emulator
 speaks the protocol as the vendor's own implementation does. Steps: ping every id, enable
-torque, sync write goal positions (addr 116), wait, sync read present positions (addr 132).
+torque, sync write goal positions (addr 116), wait, sync read present positions (addr 132),
+broadcast ping, bulk read (model number of the first id, present position of the second).
 
 usage: sdk_check.py PORT BAUD ID1,ID2,... GOAL1,GOAL2,...  (goals in ticks)
 """
@@ -12,9 +13,11 @@ import json
 import sys
 import time
 
-from dynamixel_sdk import (COMM_SUCCESS, GroupSyncRead, GroupSyncWrite, PacketHandler,
-                           PortHandler, DXL_LOBYTE, DXL_HIBYTE, DXL_LOWORD, DXL_HIWORD)
+from dynamixel_sdk import (COMM_SUCCESS, GroupBulkRead, GroupSyncRead, GroupSyncWrite,
+                           PacketHandler, PortHandler, DXL_LOBYTE, DXL_HIBYTE, DXL_LOWORD,
+                           DXL_HIWORD)
 
+ADDR_MODEL_NUMBER = 0
 ADDR_TORQUE_ENABLE = 64
 ADDR_GOAL_POSITION = 116
 ADDR_PRESENT_POSITION = 132
@@ -55,6 +58,17 @@ def main():
         if reader.isAvailable(dxl_id, ADDR_PRESENT_POSITION, 4):
             value = reader.getData(dxl_id, ADDR_PRESENT_POSITION, 4)
             report["positions"][str(dxl_id)] = value - (1 << 32) if value >= 1 << 31 else value
+    found, result = packets.broadcastPing(port)
+    report["broadcast_ping"] = packets.getTxRxResult(result)
+    report["broadcast_ids"] = sorted(found.keys())
+    bulk = GroupBulkRead(port, packets)
+    bulk.addParam(ids[0], ADDR_MODEL_NUMBER, 2)
+    bulk.addParam(ids[1], ADDR_PRESENT_POSITION, 4)
+    report["bulk_read"] = packets.getTxRxResult(bulk.txRxPacket())
+    report["bulk"] = {
+        "model": bulk.getData(ids[0], ADDR_MODEL_NUMBER, 2),
+        "position": bulk.getData(ids[1], ADDR_PRESENT_POSITION, 4),
+    }
     port.closePort()
     print(json.dumps(report))
     return 0

@@ -458,7 +458,14 @@ fn official_dynamixel_sdk_talks_to_the_emulator() {
     eprintln!("DynamixelSDK saw: {report}");
     assert_eq!(report["ping_failures"], serde_json::json!({}), "{report}");
     assert_eq!(report["torque_failures"], serde_json::json!({}), "{report}");
-    assert_eq!(report["sync_read"], "[TxRxResult] Communication success!");
+    let success = "[TxRxResult] Communication success!";
+    assert_eq!(report["sync_read"], success);
+    assert_eq!(report["broadcast_ping"], success);
+    assert_eq!(report["bulk_read"], success);
+    assert_eq!(report["broadcast_ids"], serde_json::json!(IDS), "{report}");
+    assert_eq!(report["bulk"]["model"], 1200);
+    let bulk_position = report["bulk"]["position"].as_i64().unwrap();
+    assert!((bulk_position - 1124).abs() <= 1, "{report}");
     for (id, goal) in IDS.iter().zip(&goals) {
         assert_eq!(report["models"][id.to_string()], 1200, "{report}");
         let position = report["positions"][id.to_string()].as_i64().unwrap();
