@@ -656,6 +656,45 @@ impl DomeSurface {
     }
 }
 
+/// Serialisable description of the dome, enough to rebuild a [`DomeSurface`] (stored in the
+/// calibration file).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum DomeGeometry {
+    /// An analytic ellipsoid cap.
+    Analytic(AnalyticDome),
+    /// An OBJ mesh on disk, reduced to its elastomer part (see
+    /// [`TriangleMesh::load_elastomer_obj`]).
+    MeshObj {
+        /// Path of the OBJ file.
+        path: String,
+        /// Lowest z kept, mm.
+        base_z_mm: f64,
+        /// Largest distance from the axis kept, mm.
+        max_radius_mm: f64,
+    },
+}
+
+impl DomeGeometry {
+    /// The R-Tac default: [`AnalyticDome::rtac_default`].
+    pub fn rtac_default() -> Self {
+        DomeGeometry::Analytic(AnalyticDome::rtac_default())
+    }
+
+    /// Builds the surface (loads the mesh for [`DomeGeometry::MeshObj`]).
+    pub fn build(&self) -> Result<DomeSurface, MeshError> {
+        match self {
+            DomeGeometry::Analytic(dome) => Ok(DomeSurface::Analytic(*dome)),
+            DomeGeometry::MeshObj {
+                path,
+                base_z_mm,
+                max_radius_mm,
+            } => TriangleMesh::load_elastomer_obj(Path::new(path), *base_z_mm, *max_radius_mm)
+                .map(DomeSurface::Mesh),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

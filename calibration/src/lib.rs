@@ -9,12 +9,36 @@
 //!
 //! Units: millimetres for lengths, pixels for image coordinates, radians for angles.
 
+pub mod calibrate;
 pub mod camera;
+pub mod depth_table;
 pub mod dome;
+pub mod file;
+pub mod imprints;
+pub mod io;
+pub mod pnp;
+mod raster;
+pub mod reconstruct;
 pub mod surface;
 
+pub use calibrate::{
+    BallPress, CalibrateError, CalibrateOptions, CalibrationFolder, CalibrationInputs,
+    CalibrationReport, calibrate,
+};
 pub use camera::{CameraIntrinsics, Distortion, IntrinsicsError};
-pub use dome::{AnalyticDome, DomeSurface, MeshError, TriangleMesh};
+pub use depth_table::{BallPressFit, DepthTable, DepthTableError};
+pub use dome::{AnalyticDome, DomeGeometry, DomeSurface, MeshError, TriangleMesh};
+pub use file::{CalibrationFileError, Extrinsics, PointResidual, SensorCalibration};
+pub use imprints::{
+    CaptureDetections, CaptureError, CaptureWarning, DomeImageRegion, HoleId, HoleImprint, Imprint,
+    ImprintDetector, ImprintDetectorConfig, JigHoles,
+};
+pub use io::{
+    InputError, list_capture_files, load_gray_png, load_intrinsics_json, load_jig_holes_json,
+    write_npy_f32,
+};
+pub use pnp::{PnpError, PnpSolution, solve_pnp};
+pub use reconstruct::{FrameSummary, ReconstructError, ReconstructionBuffers, Reconstructor};
 pub use surface::{SurfaceProjection, rtac_nominal_camera_from_sensor};
 
 #[cfg(test)]

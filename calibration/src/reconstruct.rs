@@ -1,0 +1,600 @@
+//! Per-frame reconstruction: indentation depth, deformed 3D points and normals in the sensor
+//! frame, deformation depth d_tac, contact area and force, in one pass over the frame.
+//!
+//! Everything that depends only on the calibration is precomputed per pixel (the paper's
+//! A^-1 (D K^-1 [u v 1]^T - b) becomes a surface point S and a sensor-frame ray w, so that a
+//! deformed point is S - M(I_delta) w). The output buffers are owned by the caller and updated
+//! sparsely: a frame rewrites only the pixels in contact now or in the previous frame.
+
+use image::GrayImage;
+use nalgebra::Isometry3;
+use serde::{Deserialize, Serialize};
+
+use crate::camera::CameraIntrinsics;
+use crate::depth_table::DepthTable;
+use crate::dome::DomeSurface;
+use crate::file::SensorCalibration;
+use crate::imprints::DomeImageRegion;
+use crate::surface::SurfaceProjection;
+
+/// Why a reconstructor could not be built or a frame not processed.
+#[derive(Debug, thiserror::Error)]
+pub enum ReconstructError {
+    /// A frame or reference has the wrong number of pixels.
+    #[error("{what} has {got} pixels, the camera has {width}x{height} = {expected}")]
+    WrongSize {
+        /// Which image.
+        what: &'static str,
+        /// Pixel count given.
+        got: usize,
+        /// Camera width, px.
+        width: u32,
+        /// Camera height, px.
+        height: u32,
+        /// Expected pixel count.
+        expected: usize,
+    },
+    /// The buffers were made for another reconstructor (other size).
+    #[error("output buffers hold {got} pixels, expected {expected}")]
+    BuffersMismatch {
+        /// Buffer pixel count.
+        got: usize,
+        /// Expected pixel count.
+        expected: usize,
+    },
+    /// The depth table is invalid.
+    #[error(transparent)]
+    DepthTable(#[from] crate::depth_table::DepthTableError),
+    /// The dome could not be rebuilt from the calibration.
+    #[error(transparent)]
+    Mesh(#[from] crate::dome::MeshError),
+    /// The calibration's intrinsics are invalid.
+    #[error(transparent)]
+    Intrinsics(#[from] crate::camera::IntrinsicsError),
+    /// No pixel sees the dome.
+    #[error("no pixel sees the dome with this calibration")]
+    EmptyMask,
+}
+
+/// Scalar results of one frame.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct FrameSummary {
+    /// d_tac: the largest indentation depth, mm. Each pixel's depth comes from the 3x3 mean of
+    /// I_delta, so this is the maximum of a 3x3 box filter (robust to single-pixel noise).
+    pub deformation_depth_mm: f32,
+    /// Contact area: summed dome area of the pixels in contact, mm^2.
+    pub contact_area_mm2: f32,
+    /// Pixels in contact.
+    pub contact_pixels: usize,
+    /// Contact force, N: `force_n_per_mm` * d_tac.
+    pub force_n: f32,
+    /// Depth-weighted centroid of the contact on the undeformed dome, sensor frame, mm
+    /// (NaN when there is no contact).
+    pub contact_centroid_sensor_mm: [f32; 3],
+}
+
+/// Caller-owned per-pixel outputs (row-major, width * height), allocated once by
+/// [`Reconstructor::new_buffers`] and updated in place by [`Reconstructor::reconstruct_into`].
+#[derive(Debug, Clone)]
+pub struct ReconstructionBuffers {
+    /// Indentation depth along the pixel ray, mm; 0 without contact, NaN outside the mask.
+    pub depth_mm: Vec<f32>,
+    /// Deformed surface point, sensor frame, mm; NaN outside the mask.
+    pub points_sensor_mm: Vec<[f32; 3]>,
+    /// Outward unit normal of the deformed surface, sensor frame; NaN outside the mask.
+    pub normals_sensor: Vec<[f32; 3]>,
+    /// Pixels in contact in the last frame.
+    pub contact_pixels: Vec<u32>,
+    /// Pixels rewritten in the last frame (contact and their neighbours).
+    touched: Vec<u32>,
+    candidates: Vec<u32>,
+    stamp: Vec<u32>,
+    frame_counter: u32,
+}
+
+/// Precomputed per-pixel model of one sensor.
+#[derive(Debug, Clone)]
+pub struct Reconstructor {
+    width: u32,
+    height: u32,
+    reference: Vec<u8>,
+    /// Reference where the pixel is usable, 0 elsewhere (so that no pixel outside can pass
+    /// the candidate test: 0 - frame saturates to 0).
+    reference_usable: Vec<u8>,
+    usable: Vec<bool>,
+    surface_points: Vec<[f32; 3]>,
+    rays_sensor: Vec<[f32; 3]>,
+    reference_normals: Vec<[f32; 3]>,
+    pixel_area_mm2: Vec<f32>,
+    /// Depth for each sum of nine I_delta values (0 ..= 9 * 255), mm.
+    depth_by_sum: Vec<f32>,
+    contact_sum_threshold: i32,
+    candidate_level: u8,
+    force_n_per_mm: f32,
+    glare_level: u8,
+    region: Option<DomeImageRegion>,
+    geometric_mask: Vec<bool>,
+}
+
+/// Reference pixels at or above this are LED glare: never counted as contact.
+pub const GLARE_LEVEL: u8 = 250;
+
+const NAN3: [f32; 3] = [f32::NAN; 3];
+
+impl Reconstructor {
+    /// Builds from a calibration file's content and a current no-contact reference frame.
+    pub fn new(
+        calibration: &SensorCalibration,
+        reference: &GrayImage,
+    ) -> Result<Self, ReconstructError> {
+        calibration.intrinsics.validate()?;
+        let dome = calibration.dome.build()?;
+        Self::from_parts(
+            &calibration.intrinsics,
+            &calibration.camera_from_sensor(),
+            &dome,
+            Some(calibration.dome_region),
+            &calibration.depth_table,
+            calibration.force_n_per_mm,
+            reference.as_raw(),
+        )
+    }
+
+    /// Builds from explicit parts (any camera, pose and dome; `region` limits the pixels to a
+    /// disc of the image, None uses every pixel that sees the dome).
+    pub fn from_parts(
+        intrinsics: &CameraIntrinsics,
+        camera_from_sensor: &Isometry3<f64>,
+        dome: &DomeSurface,
+        region: Option<DomeImageRegion>,
+        depth_table: &DepthTable,
+        force_n_per_mm: f64,
+        reference: &[u8],
+    ) -> Result<Self, ReconstructError> {
+        let projection = SurfaceProjection::compute(intrinsics, camera_from_sensor, dome);
+        Self::from_projection(&projection, region, depth_table, force_n_per_mm, reference)
+    }
+
+    /// Builds from a precomputed surface projection.
+    pub fn from_projection(
+        projection: &SurfaceProjection,
+        region: Option<DomeImageRegion>,
+        depth_table: &DepthTable,
+        force_n_per_mm: f64,
+        reference: &[u8],
+    ) -> Result<Self, ReconstructError> {
+        depth_table.validate()?;
+        let (width, height) = (projection.width(), projection.height());
+        let (w, h) = (width as usize, height as usize);
+        let count = w * h;
+        let rotation_sensor_from_camera = projection.camera_from_sensor().rotation.inverse();
+        let mut geometric_mask = vec![false; count];
+        let mut surface_points = vec![NAN3; count];
+        let mut rays_sensor = vec![NAN3; count];
+        let mut reference_normals = vec![NAN3; count];
+        for i in 0..count {
+            let (u, v) = (i % w, i / w);
+            // The image border is excluded so that 3x3 neighbourhoods never leave the image.
+            let inside_border = u > 0 && v > 0 && u + 1 < w && v + 1 < h;
+            let in_region = region
+                .map(|r| r.radial_distance_px(u as f64, v as f64) <= r.radius_px)
+                .unwrap_or(true);
+            let (Some(point), Some(normal)) = (
+                projection.surface_point_sensor_mm(i),
+                projection.surface_normal_sensor(i),
+            ) else {
+                continue;
+            };
+            if !(inside_border && in_region) {
+                continue;
+            }
+            geometric_mask[i] = true;
+            surface_points[i] = [point.x, point.y, point.z];
+            let ray = projection.ray_camera[i];
+            let ray = nalgebra::Vector3::new(f64::from(ray[0]), f64::from(ray[1]), 1.0);
+            let w_sensor = rotation_sensor_from_camera * ray;
+            rays_sensor[i] = [w_sensor.x as f32, w_sensor.y as f32, w_sensor.z as f32];
+            reference_normals[i] = [normal.x, normal.y, normal.z];
+        }
+        if !geometric_mask.iter().any(|m| *m) {
+            return Err(ReconstructError::EmptyMask);
+        }
+        let pixel_area_mm2 = (0..count)
+            .map(|i| {
+                if !geometric_mask[i] {
+                    return 0.0;
+                }
+                let du = central_difference(&surface_points, &geometric_mask, i, 1);
+                let dv = central_difference(&surface_points, &geometric_mask, i, w);
+                norm3(cross3(du, dv))
+            })
+            .collect();
+        let depth_by_sum = (0..=9 * 255)
+            .map(|sum| depth_table.depth_for_delta(sum as f32 / 9.0))
+            .collect();
+        let mut reconstructor = Self {
+            width,
+            height,
+            reference: Vec::new(),
+            reference_usable: Vec::new(),
+            usable: Vec::new(),
+            surface_points,
+            rays_sensor,
+            reference_normals,
+            pixel_area_mm2,
+            depth_by_sum,
+            contact_sum_threshold: (9.0 * depth_table.contact_threshold).ceil().max(1.0) as i32,
+            candidate_level: (depth_table.contact_threshold / 2.0)
+                .floor()
+                .clamp(1.0, 255.0) as u8,
+            force_n_per_mm: force_n_per_mm as f32,
+            glare_level: GLARE_LEVEL,
+            region,
+            geometric_mask,
+        };
+        reconstructor.set_reference(reference)?;
+        Ok(reconstructor)
+    }
+
+    /// Replaces the no-contact reference frame (e.g. re-captured at start-up).
+    pub fn set_reference(&mut self, reference: &[u8]) -> Result<(), ReconstructError> {
+        self.check_size("reference", reference.len())?;
+        self.reference = reference.to_vec();
+        self.usable = self
+            .geometric_mask
+            .iter()
+            .zip(reference)
+            .map(|(m, r)| *m && *r < self.glare_level)
+            .collect();
+        self.reference_usable = reference
+            .iter()
+            .zip(&self.usable)
+            .map(|(r, u)| if *u { *r } else { 0 })
+            .collect();
+        Ok(())
+    }
+
+    fn check_size(&self, what: &'static str, got: usize) -> Result<(), ReconstructError> {
+        let expected = self.width as usize * self.height as usize;
+        if got != expected {
+            return Err(ReconstructError::WrongSize {
+                what,
+                got,
+                width: self.width,
+                height: self.height,
+                expected,
+            });
+        }
+        Ok(())
+    }
+
+    /// Image width, px.
+    pub fn width(&self) -> u32 {
+        self.width
+    }
+
+    /// Image height, px.
+    pub fn height(&self) -> u32 {
+        self.height
+    }
+
+    /// Pixels that are reconstructed (see the dome, inside the image region, not glare).
+    pub fn usable_mask(&self) -> &[bool] {
+        &self.usable
+    }
+
+    /// The image region in use, if any.
+    pub fn region(&self) -> Option<&DomeImageRegion> {
+        self.region.as_ref()
+    }
+
+    /// Fresh output buffers in the no-contact state.
+    pub fn new_buffers(&self) -> ReconstructionBuffers {
+        let count = self.usable.len();
+        ReconstructionBuffers {
+            depth_mm: self
+                .usable
+                .iter()
+                .map(|u| if *u { 0.0 } else { f32::NAN })
+                .collect(),
+            points_sensor_mm: (0..count)
+                .map(|i| {
+                    if self.usable[i] {
+                        self.surface_points[i]
+                    } else {
+                        NAN3
+                    }
+                })
+                .collect(),
+            normals_sensor: (0..count)
+                .map(|i| {
+                    if self.usable[i] {
+                        self.reference_normals[i]
+                    } else {
+                        NAN3
+                    }
+                })
+                .collect(),
+            contact_pixels: Vec::with_capacity(count / 8),
+            touched: Vec::with_capacity(count / 8),
+            candidates: Vec::with_capacity(count / 8),
+            stamp: vec![0; count],
+            frame_counter: 0,
+        }
+    }
+
+    /// Reconstructs one frame (row-major 8-bit grey, width * height) into `out`, which must
+    /// come from [`Reconstructor::new_buffers`] of this reconstructor (after a reference change
+    /// too: buffers stay valid). Allocates nothing once the buffers have grown to the contact
+    /// size.
+    pub fn reconstruct_into(
+        &self,
+        frame: &[u8],
+        out: &mut ReconstructionBuffers,
+    ) -> Result<FrameSummary, ReconstructError> {
+        self.check_size("frame", frame.len())?;
+        if out.depth_mm.len() != self.usable.len() {
+            return Err(ReconstructError::BuffersMismatch {
+                got: out.depth_mm.len(),
+                expected: self.usable.len(),
+            });
+        }
+        // Undo the previous frame.
+        for &i in &out.touched {
+            let i = i as usize;
+            let usable = self.usable[i];
+            out.depth_mm[i] = if usable { 0.0 } else { f32::NAN };
+            out.points_sensor_mm[i] = if usable { self.surface_points[i] } else { NAN3 };
+            out.normals_sensor[i] = if usable {
+                self.reference_normals[i]
+            } else {
+                NAN3
+            };
+        }
+        out.touched.clear();
+        out.contact_pixels.clear();
+        out.candidates.clear();
+        out.frame_counter = out.frame_counter.wrapping_add(1);
+        if out.frame_counter == 0 {
+            out.stamp.iter_mut().for_each(|s| *s = 0);
+            out.frame_counter = 1;
+        }
+        self.find_candidates(frame, &mut out.candidates);
+        let w = self.width as usize;
+        let max_sum = self.depth_by_sum.len() as i32 - 1;
+        let mut summary = FrameSummary {
+            contact_centroid_sensor_mm: [f32::NAN; 3],
+            ..FrameSummary::default()
+        };
+        let mut centroid = [0.0_f32; 3];
+        let mut centroid_weight = 0.0_f32;
+        for &candidate in &out.candidates {
+            let i = candidate as usize;
+            let mut sum = 0i32;
+            for row in [i - w, i, i + w] {
+                sum += self.reference[row - 1..=row + 1]
+                    .iter()
+                    .zip(&frame[row - 1..=row + 1])
+                    .map(|(r, f)| i32::from(*r) - i32::from(*f))
+                    .sum::<i32>();
+            }
+            if sum < self.contact_sum_threshold {
+                continue;
+            }
+            let depth = self.depth_by_sum[sum.min(max_sum) as usize];
+            if depth <= 0.0 {
+                continue;
+            }
+            out.depth_mm[i] = depth;
+            let (s, r) = (self.surface_points[i], self.rays_sensor[i]);
+            out.points_sensor_mm[i] = [
+                s[0] - depth * r[0],
+                s[1] - depth * r[1],
+                s[2] - depth * r[2],
+            ];
+            out.contact_pixels.push(candidate);
+            summary.deformation_depth_mm = summary.deformation_depth_mm.max(depth);
+            summary.contact_area_mm2 += self.pixel_area_mm2[i];
+            for (c, s) in centroid.iter_mut().zip(s) {
+                *c += depth * s;
+            }
+            centroid_weight += depth;
+        }
+        summary.contact_pixels = out.contact_pixels.len();
+        summary.force_n = self.force_n_per_mm * summary.deformation_depth_mm;
+        if centroid_weight > 0.0 {
+            summary.contact_centroid_sensor_mm = centroid.map(|c| c / centroid_weight);
+        }
+        // Normals of the contact pixels and their 4-neighbours (whose differences changed).
+        let stamp = out.frame_counter;
+        for k in 0..out.contact_pixels.len() {
+            let i = out.contact_pixels[k] as usize;
+            for j in [i, i - 1, i + 1, i - w, i + w] {
+                if out.stamp[j] == stamp || !self.usable[j] {
+                    continue;
+                }
+                out.stamp[j] = stamp;
+                out.touched.push(j as u32);
+                out.normals_sensor[j] = self.deformed_normal(&out.points_sensor_mm, j);
+            }
+        }
+        Ok(summary)
+    }
+
+    /// Pixels whose raw I_delta reaches half the contact threshold (cheap pre-filter).
+    fn find_candidates(&self, frame: &[u8], candidates: &mut Vec<u32>) {
+        const CHUNK: usize = 64;
+        let level = self.candidate_level;
+        let reference = &self.reference_usable;
+        let full = reference.len() / CHUNK * CHUNK;
+        for (chunk, (r, f)) in reference[..full]
+            .chunks_exact(CHUNK)
+            .zip(frame[..full].chunks_exact(CHUNK))
+            .enumerate()
+        {
+            // Branch-free test of the whole chunk first (vectorises); most chunks are empty.
+            let any = r
+                .iter()
+                .zip(f)
+                .fold(false, |acc, (r, f)| acc | (r.saturating_sub(*f) >= level));
+            if any {
+                for k in 0..CHUNK {
+                    if r[k].saturating_sub(f[k]) >= level {
+                        candidates.push((chunk * CHUNK + k) as u32);
+                    }
+                }
+            }
+        }
+        for i in full..reference.len() {
+            if reference[i].saturating_sub(frame[i]) >= level {
+                candidates.push(i as u32);
+            }
+        }
+    }
+
+    fn deformed_normal(&self, points: &[[f32; 3]], i: usize) -> [f32; 3] {
+        let w = self.width as usize;
+        let du = central_difference(points, &self.usable, i, 1);
+        let dv = central_difference(points, &self.usable, i, w);
+        let n = cross3(du, dv);
+        let length = norm3(n);
+        let reference = self.reference_normals[i];
+        if length.is_nan() || length <= 0.0 {
+            return reference;
+        }
+        // Orient like the undeformed normal (outward), whatever the image handedness.
+        let sign = if dot3(n, reference) < 0.0 { -1.0 } else { 1.0 } / length;
+        [n[0] * sign, n[1] * sign, n[2] * sign]
+    }
+
+    /// Reconstructs into fresh buffers (allocates; for one-off use).
+    pub fn reconstruct(
+        &self,
+        frame: &[u8],
+    ) -> Result<(ReconstructionBuffers, FrameSummary), ReconstructError> {
+        let mut buffers = self.new_buffers();
+        let summary = self.reconstruct_into(frame, &mut buffers)?;
+        Ok((buffers, summary))
+    }
+}
+
+/// Half the difference of the neighbours at `i - step` and `i + step` (one-sided where a
+/// neighbour is outside `valid`), mm per pixel.
+fn central_difference(points: &[[f32; 3]], valid: &[bool], i: usize, step: usize) -> [f32; 3] {
+    let before = i.checked_sub(step).filter(|&j| valid[j]);
+    let after = Some(i + step).filter(|&j| j < valid.len() && valid[j]);
+    let (a, b, scale) = match (before, after) {
+        (Some(a), Some(b)) => (a, b, 0.5),
+        (None, Some(b)) => (i, b, 1.0),
+        (Some(a), None) => (a, i, 1.0),
+        (None, None) => return [0.0; 3],
+    };
+    let (pa, pb) = (points[a], points[b]);
+    [
+        (pb[0] - pa[0]) * scale,
+        (pb[1] - pa[1]) * scale,
+        (pb[2] - pa[2]) * scale,
+    ]
+}
+
+fn cross3(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+
+fn dot3(a: [f32; 3], b: [f32; 3]) -> f32 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+fn norm3(a: [f32; 3]) -> f32 {
+    dot3(a, a).sqrt()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::depth_table::ball_indentation_mm;
+    use crate::dome::AnalyticDome;
+    use crate::surface::rtac_nominal_camera_from_sensor;
+    use crate::test_support::rtac_intrinsics;
+    use nalgebra::Point3;
+
+    #[test]
+    fn reconstructs_a_rendered_ball_press_and_resets_between_frames() {
+        let cam = rtac_intrinsics();
+        let pose = rtac_nominal_camera_from_sensor();
+        let dome = DomeSurface::Analytic(AnalyticDome::rtac_default());
+        let projection = SurfaceProjection::compute(&cam, &pose, &dome);
+        let table = DepthTable::linear(0.01, 6.0);
+        let reference = vec![180u8; 640 * 480];
+        let reconstructor =
+            Reconstructor::from_projection(&projection, None, &table, 2.0, &reference).unwrap();
+        let contact = Point3::new(0.0, 0.0, 21.1);
+        let centre = contact + nalgebra::Vector3::z() * (4.0 - 0.6);
+        let truth = ball_indentation_mm(&projection, &pose, &centre, 4.0);
+        let frame: Vec<u8> = truth
+            .iter()
+            .map(|d| (180.0 - d / 0.01).round().clamp(0.0, 255.0) as u8)
+            .collect();
+        let mut buffers = reconstructor.new_buffers();
+        let summary = reconstructor
+            .reconstruct_into(&frame, &mut buffers)
+            .unwrap();
+        // The ray through the ball's lowest point is (nearly) the optical axis: 0.6 mm deep.
+        assert!(
+            (summary.deformation_depth_mm - 0.6).abs() < 0.02,
+            "{summary:?}"
+        );
+        assert!((summary.force_n - 2.0 * summary.deformation_depth_mm).abs() < 1e-6);
+        // Contact patch radius sqrt(2 R d) ~ 2.1 mm over a curved dome: ~14 mm^2 (the cut at
+        // 0.06 mm makes it a bit smaller).
+        assert!(
+            summary.contact_area_mm2 > 8.0 && summary.contact_area_mm2 < 16.0,
+            "{summary:?}"
+        );
+        let centroid = summary.contact_centroid_sensor_mm;
+        assert!(
+            centroid[0].abs() < 0.05 && centroid[1].abs() < 0.05,
+            "{centroid:?}"
+        );
+        let mut worst = 0.0_f32;
+        for &i in &buffers.contact_pixels {
+            let i = i as usize;
+            worst = worst.max((buffers.depth_mm[i] - truth[i]).abs());
+            // Deformed points lie on the ball.
+            let p = buffers.points_sensor_mm[i];
+            let r = ((p[0] as f64 - centre.x).powi(2)
+                + (p[1] as f64 - centre.y).powi(2)
+                + (p[2] as f64 - centre.z).powi(2))
+            .sqrt();
+            assert!((r - 4.0).abs() < 0.05, "pixel {i}: {r}");
+        }
+        assert!(worst < 0.03, "worst depth error {worst}");
+        // Normal at the bottom of the indentation points along the ball's (inward) surface:
+        // still +z-ish on the axis.
+        let axis_pixel = (cam.cy.round() as usize) * 640 + cam.cx.round() as usize;
+        assert!(buffers.normals_sensor[axis_pixel][2] > 0.99);
+        // The next, contact-free frame restores the reference state everywhere.
+        let summary = reconstructor
+            .reconstruct_into(&reference, &mut buffers)
+            .unwrap();
+        assert_eq!(summary.contact_pixels, 0);
+        let fresh = reconstructor.new_buffers();
+        for i in 0..640 * 480 {
+            let same = |a: f32, b: f32| a == b || (a.is_nan() && b.is_nan());
+            assert!(same(buffers.depth_mm[i], fresh.depth_mm[i]));
+            assert!(
+                (0..3).all(|k| same(buffers.points_sensor_mm[i][k], fresh.points_sensor_mm[i][k]))
+            );
+            assert!((0..3).all(|k| same(buffers.normals_sensor[i][k], fresh.normals_sensor[i][k])));
+        }
+        assert!(
+            reconstructor
+                .reconstruct_into(&frame[1..], &mut buffers)
+                .is_err()
+        );
+    }
+}

@@ -1,0 +1,253 @@
+//! Real R-Tac sensor-1 captures (dataset folder named by `PPTAC_RTAC_DATASET`), compared with
+//! OpenCV's solvePnP run by `calibration/scripts/opencv_pnp.py` under `PPTAC_PYTHON`.
+
+// Test code: a failed unwrap is a failed test.
+#![allow(clippy::unwrap_used)]
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::Instant;
+
+use nalgebra::{Point2, Point3, Vector3};
+use pptac_calibration::calibrate::{correspondences, rotation_difference_rad};
+use pptac_calibration::{
+    CalibrateOptions, CalibrationFolder, DomeSurface, ImprintDetector, ImprintDetectorConfig,
+    Reconstructor, SurfaceProjection, TriangleMesh, calibrate,
+};
+
+fn dataset() -> Option<PathBuf> {
+    match std::env::var_os("PPTAC_RTAC_DATASET") {
+        Some(dir) => Some(PathBuf::from(dir)),
+        None => {
+            eprintln!(
+                "SKIPPED: PPTAC_RTAC_DATASET not set; point it at the real R-Tac calibration \
+                 folder (e.g. /work/shared/datasets/rtac-sensor1-calibration) to run this test"
+            );
+            None
+        }
+    }
+}
+
+#[test]
+fn every_capture_has_five_imprints() {
+    let Some(dir) = dataset() else { return };
+    let folder = CalibrationFolder::load(&dir).unwrap();
+    assert_eq!(folder.captures.len(), 30);
+    let detector = ImprintDetector::new(&folder.reference, ImprintDetectorConfig::default());
+    let region = detector.region();
+    eprintln!(
+        "dome disc: centre ({:.1}, {:.1}) px, radius {:.1} px",
+        region.centre_u_px, region.centre_v_px, region.radius_px
+    );
+    for (file, image) in &folder.captures {
+        let (detections, warnings) = detector.detect_capture(file, image, &folder.holes).unwrap();
+        assert_eq!(detections.imprints.len(), 5, "{file}");
+        let areas: Vec<usize> = detections.imprints.iter().map(|i| i.area_px).collect();
+        eprintln!("{file}: areas {areas:?} px, {} warning(s)", warnings.len());
+    }
+}
+
+/// OpenCV's (rvec, tvec, rms) for the same correspondences, or None when PPTAC_PYTHON is unset.
+fn opencv_solve_pnp(
+    object: &[Point3<f64>],
+    image: &[Point2<f64>],
+    folder: &CalibrationFolder,
+) -> Option<(Vector3<f64>, Vector3<f64>, f64)> {
+    let Some(python) = std::env::var_os("PPTAC_PYTHON") else {
+        eprintln!(
+            "OpenCV comparison did NOT run: PPTAC_PYTHON not set (a venv with \
+             calibration/scripts/requirements.txt installed)"
+        );
+        return None;
+    };
+    let k = &folder.intrinsics;
+    let d = k.distortion;
+    let request = serde_json::json!({
+        "object_points": object.iter().map(|p| [p.x, p.y, p.z]).collect::<Vec<_>>(),
+        "image_points": image.iter().map(|p| [p.x, p.y]).collect::<Vec<_>>(),
+        "camera_matrix": [[k.fx, 0.0, k.cx], [0.0, k.fy, k.cy], [0.0, 0.0, 1.0]],
+        "dist_coeffs": [d.k1, d.k2, d.p1, d.p2, d.k3],
+    });
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/opencv_pnp.py");
+    let mut child = Command::new(python)
+        .arg(script)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("PPTAC_PYTHON does not start");
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(request.to_string().as_bytes())
+        .unwrap();
+    let output = child.wait_with_output().unwrap();
+    assert!(output.status.success(), "opencv_pnp.py failed");
+    let reply: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    let vector = |name: &str| {
+        let v: Vec<f64> = serde_json::from_value(reply[name].clone()).unwrap();
+        Vector3::new(v[0], v[1], v[2])
+    };
+    eprintln!("OpenCV {}", reply["opencv_version"]);
+    Some((
+        vector("rvec"),
+        vector("tvec"),
+        reply["rms_px"].as_f64().unwrap(),
+    ))
+}
+
+#[test]
+fn extrinsics_agree_with_opencv() {
+    let Some(dir) = dataset() else { return };
+    let folder = CalibrationFolder::load(&dir).unwrap();
+    let inputs = folder.inputs("sensor1", "2025-01-01T00:00:00Z");
+    let (report, calibration) = calibrate(&inputs, &CalibrateOptions::default()).unwrap();
+    assert!(report.rejected.is_empty());
+    assert_eq!(report.residuals.len(), 150);
+    let rvec = Vector3::from(report.rvec);
+    let tvec = Vector3::from(report.tvec);
+    eprintln!(
+        "pptac: rvec {rvec:?} rad, tvec {tvec:?} mm, RMS {:.4} px over {} points",
+        report.rmse_px,
+        report.residuals.len()
+    );
+    let mut per_ring = [(0.0, 0usize); 5];
+    for residual in &report.residuals {
+        let hole = folder.holes.get(residual.hole).unwrap();
+        let ring = match hole.x.hypot(hole.y) {
+            r if r < 1.0 => 0,
+            r if r < 6.0 => 1,
+            r if r < 10.0 => 2,
+            r if r < 12.5 => 3,
+            _ => 4,
+        };
+        per_ring[ring].0 += residual.error_px * residual.error_px;
+        per_ring[ring].1 += 1;
+    }
+    for (ring, (sum, count)) in per_ring.iter().enumerate() {
+        eprintln!(
+            "ring {ring}: RMS {:.2} px ({count} points)",
+            (sum / *count as f64).sqrt()
+        );
+    }
+    let outliers = report.residuals.iter().filter(|r| r.outlier).count();
+    eprintln!(
+        "outliers (> 3x median): {outliers}; warnings: {}",
+        report.warnings.len()
+    );
+    for warning in &report.warnings {
+        eprintln!("  {warning}");
+    }
+    assert!(report.rmse_px < 10.0, "{}", report.rmse_px);
+    assert_eq!(calibration.extrinsics.rvec, report.rvec);
+
+    let (object, image) = correspondences(&report.detections, &folder.holes);
+    let Some((cv_rvec, cv_tvec, cv_rms)) = opencv_solve_pnp(&object, &image, &folder) else {
+        return;
+    };
+    let angle_deg = rotation_difference_rad(&rvec, &cv_rvec).to_degrees();
+    let offset_mm = (tvec - cv_tvec).norm();
+    eprintln!(
+        "OpenCV: rvec {cv_rvec:?}, tvec {cv_tvec:?}, RMS {cv_rms:.4} px; \
+         difference {angle_deg:.2e} deg, {offset_mm:.2e} mm"
+    );
+    assert!(angle_deg < 0.05, "rotation differs by {angle_deg} deg");
+    assert!(offset_mm < 0.01, "translation differs by {offset_mm} mm");
+    assert!(
+        report.rmse_px <= cv_rms + 1e-9,
+        "RMS {} > OpenCV's {cv_rms}",
+        report.rmse_px
+    );
+}
+
+#[test]
+fn mesh_and_analytic_dome_give_the_same_reference_depth() {
+    let Some(dir) = dataset() else { return };
+    let folder = CalibrationFolder::load(&dir).unwrap();
+    let (_, calibration) = calibrate(
+        &folder.inputs("sensor1", "2025-01-01T00:00:00Z"),
+        &CalibrateOptions::default(),
+    )
+    .unwrap();
+    let mesh = TriangleMesh::load_elastomer_obj(&dir.join("dome_surface.obj"), 6.0, 15.1).unwrap();
+    eprintln!("elastomer mesh: {} triangles", mesh.triangles().len());
+    let pose = calibration.camera_from_sensor();
+    let start = Instant::now();
+    let from_mesh = SurfaceProjection::compute(&folder.intrinsics, &pose, &DomeSurface::Mesh(mesh));
+    eprintln!(
+        "D(u, v) from the mesh: {:.0} ms (this build)",
+        start.elapsed().as_secs_f64() * 1e3
+    );
+    let analytic = SurfaceProjection::compute(
+        &folder.intrinsics,
+        &pose,
+        &DomeSurface::Analytic(pptac_calibration::AnalyticDome::rtac_default()),
+    );
+    let region = calibration.dome_region;
+    let mut worst = 0.0_f32;
+    let mut compared = 0;
+    for i in 0..from_mesh.depth_mm.len() {
+        let (u, v) = ((i % 640) as f64, (i / 640) as f64);
+        if region.radial_distance_px(u, v) > region.radius_px {
+            continue;
+        }
+        assert_eq!(from_mesh.mask[i], analytic.mask[i], "pixel {i}");
+        if from_mesh.mask[i] {
+            worst = worst.max((from_mesh.depth_mm[i] - analytic.depth_mm[i]).abs());
+            compared += 1;
+        }
+    }
+    eprintln!("{compared} pixels: largest |D_mesh - D_analytic| = {worst:.4} mm");
+    assert!(compared > 100_000);
+    // The mesh's facets deviate from the sphere by at most ~0.01 mm.
+    assert!(worst < 0.02, "{worst}");
+}
+
+#[test]
+fn reconstruction_puts_pin_tips_near_their_holes() {
+    let Some(dir) = dataset() else { return };
+    let folder = CalibrationFolder::load(&dir).unwrap();
+    let (report, calibration) = calibrate(
+        &folder.inputs("sensor1", "2025-01-01T00:00:00Z"),
+        &CalibrateOptions::default(),
+    )
+    .unwrap();
+    let reconstructor = Reconstructor::new(&calibration, &folder.reference).unwrap();
+    let mut buffers = reconstructor.new_buffers();
+    let mut depths = Vec::new();
+    let mut distances = Vec::new();
+    for ((file, image), detections) in folder.captures.iter().zip(&report.detections) {
+        assert_eq!(file, &detections.file);
+        let summary = reconstructor
+            .reconstruct_into(image.as_raw(), &mut buffers)
+            .unwrap();
+        depths.push(summary.deformation_depth_mm);
+        for imprint in &detections.imprints {
+            let i = imprint.v.round() as usize * 640 + imprint.u.round() as usize;
+            let p = buffers.points_sensor_mm[i];
+            let hole = folder.holes.get(imprint.hole).unwrap();
+            if p[0].is_nan() {
+                continue;
+            }
+            let tip = Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+            distances.push((tip - hole).norm());
+        }
+    }
+    depths.sort_by(f32::total_cmp);
+    distances.sort_by(f64::total_cmp);
+    eprintln!(
+        "d_tac over the 30 captures: min {:.3} median {:.3} max {:.3} mm",
+        depths[0], depths[15], depths[29]
+    );
+    eprintln!(
+        "reconstructed pin tip to hole: median {:.2} mm, max {:.2} mm ({} imprints)",
+        distances[distances.len() / 2],
+        distances[distances.len() - 1],
+        distances.len()
+    );
+    // The pins go 0.6 mm into the dome; the default table gives ~0.007 mm per grey level.
+    assert!(depths[15] > 0.3 && depths[15] < 1.0);
+    assert!(distances.len() >= 140);
+    assert!(distances[distances.len() / 2] < 1.0);
+}
