@@ -2,7 +2,8 @@
 //! ROBOTIS's official DynamixelSDK (when `PPTAC_PYTHON` names a venv that has it).
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
 use pptac_devices::{DeviceError, HandBus, JOINT_COUNT, JOINTS};
@@ -10,7 +11,7 @@ use pptac_dynamixel::control_table::{self as ct, HardwareError, OperatingMode};
 use pptac_dynamixel::protocol::BROADCAST_ID;
 use pptac_dynamixel::{
     BusTiming, DxlError, DynamixelBus, DynamixelHand, DynamixelHandConfig, EmulatorConfig,
-    EmulatorHandle,
+    EmulatorHandle, run_emulator,
 };
 
 static NEXT_LINK: AtomicUsize = AtomicUsize::new(0);
@@ -67,6 +68,35 @@ fn pings_all_sixteen_motors_and_names_a_missing_id() {
     let error = bus.ping(17).unwrap_err();
     assert!(matches!(&error, DxlError::NoReply { ids, .. } if ids == &[17]));
     assert!(error.to_string().contains("motor 17"), "{error}");
+}
+
+#[test]
+fn run_emulator_serves_until_stopped_and_removes_its_link() {
+    let link = link_path("run");
+    let config = EmulatorConfig::for_cli(&link, 1_000_000, "3-4").unwrap();
+    let stop = Arc::new(AtomicBool::new(false));
+    let thread_stop = Arc::clone(&stop);
+    let server = std::thread::spawn(move || run_emulator(config, thread_stop));
+    let deadline = Instant::now() + Duration::from_secs(2);
+    while std::fs::symlink_metadata(&link).is_err() {
+        assert!(Instant::now() < deadline, "link never appeared");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let mut bus =
+        DynamixelBus::open(&link.to_string_lossy(), 1_000_000, BusTiming::default()).unwrap();
+    let (replies, silent) = bus.ping_all(&[2, 3, 4, 5]).unwrap();
+    assert_eq!(
+        replies.iter().map(|reply| reply.id).collect::<Vec<_>>(),
+        [3, 4]
+    );
+    assert_eq!(silent, [2, 5]);
+    drop(bus);
+    stop.store(true, Ordering::Relaxed);
+    server.join().unwrap().unwrap();
+    assert!(
+        std::fs::symlink_metadata(&link).is_err(),
+        "link left behind"
+    );
 }
 
 #[test]
