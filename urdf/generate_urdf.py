@@ -56,11 +56,16 @@ LIMITS_RAD = {
 EFFORT_NM = 0.93
 VELOCITY_RAD_S = 10.8
 
-# R-Tac fingertip (replaces the LEAP fingertip): a hemispherical elastomer dome on a short
-# housing fixed to the distal link. The dome axis points along the distal phalanx.
-DOME_RADIUS_M = 0.020
+# R-Tac fingertip (replaces the LEAP fingertip): a hemispherical elastomer dome on a sensor
+# body fixed to the distal link; the dome axis points along the distal phalanx. Sensor frame
+# as in the calibration crate (pptac_calibration): origin on the dome axis at the sensor
+# body's bottom face, z along the dome axis; the dome is a sphere of radius 15.1 mm centred at
+# z = 6.0 mm (fitted to the dataset's dome mesh), the camera sits on the axis at z = -7.1 mm
+# with image down (+v) along the sensor's +x (rtac_nominal_camera_from_sensor).
+DOME_RADIUS_M = 0.0151
+SENSOR_TO_DOME_CENTRE_M = 0.0060
+SENSOR_TO_CAMERA_M = -0.0071
 DOME_CENTRE_FROM_LAST_JOINT_M = 0.030  # along the phalanx, from the DIP (IP) axis (assumed)
-CAMERA_BEHIND_DOME_CENTRE_M = 0.006  # camera on the dome axis, below the dome's base (assumed)
 # The fingers' mid-line sits 13 mm dorsal of the PIP/DIP axes and on the abduction axis
 # (LEAP: the fingertip mesh origin lies there). The thumb's dome is on its IP joint's origin line.
 FINGER_MIDLINE_FROM_DIP = (0.0, 0.0086 - 0.0227, -0.0065 + 0.0195)
@@ -192,14 +197,13 @@ def limits_of(joint_name):
 
 
 def sensor_frame_rpy(distal):
-    """Dome/camera frame: z along the dome axis (outwards), y towards the palmar side of the
-    phalanx (image 'down'), x = y cross z. Returned as rpy relative to the distal link, whose
+    """Sensor (and dome) frame: z along the dome axis (outwards), x towards the palmar side of
+    the phalanx (the side it flexes to; assumed: how the sensor is turned about its axis on
+    the real hand is to be checked), y = z cross x. As rpy relative to the distal link, whose
     axes are the palm's at q = 0."""
     if distal == (1.0, 0.0, 0.0):
-        # fingers: z = +x_palm, y = -z_palm (palmar), x = -y_palm
-        return (-HALF_PI, 0.0, -HALF_PI)
-    # thumb: z = +y_palm, y = +x_palm (the side the thumb flexes to), x = +z_palm
-    return (0.0, -HALF_PI, -HALF_PI)
+        return (0.0, HALF_PI, 0.0)  # fingers: z = +x_palm, x = -z_palm, y = +y_palm
+    return (-HALF_PI, 0.0, 0.0)  # thumb: z = +y_palm, x = +x_palm, y = -z_palm
 
 
 # Order of the joint elements in the file: that of pptac_devices::JOINTS (bus order). For the
@@ -230,21 +234,25 @@ def hand_body():
             if i + 1 < len(joints):
                 end = sub(joints[i + 1][1], joint_origin)
             else:
-                end = add(midline, scale(distal, DOME_CENTRE_FROM_LAST_JOINT_M))
+                end = add(midline, scale(distal, DOME_CENTRE_FROM_LAST_JOINT_M - SENSOR_TO_DOME_CENTRE_M))
             shapes = [segment((0.0, 0.0, 0.0), end, PHALANX_RADIUS_M, "servo_black")] if norm(end) > 1e-6 else []
             out.append(link(child_links[i], shapes))
             parent, parent_origin = child_links[i], joint_origin
         order = FILE_ORDER["thumb" if finger == "thumb" else "finger"]
         out.extend(joint_xml[f"{finger}_{suffix}"] for suffix in order)
         dome_centre = add(midline, scale(distal, DOME_CENTRE_FROM_LAST_JOINT_M))
-        rpy = sensor_frame_rpy(distal)
-        out.append(fixed_joint(f"{finger}_dome_joint", parent, f"{finger}_dome", dome_centre, rpy))
-        # The dome frame's z is the dome axis, so the half-sphere sits on +z of the dome frame:
-        # a sphere of the dome's radius is the primitive for both visual and collision.
+        sensor_origin = add(dome_centre, scale(distal, -SENSOR_TO_DOME_CENTRE_M))
+        sensor = f"{finger}_sensor"
+        out.append(fixed_joint(f"{finger}_sensor_joint", parent, sensor, sensor_origin, sensor_frame_rpy(distal)))
+        out.append(link(sensor))
+        out.append(fixed_joint(f"{finger}_dome_joint", sensor, f"{finger}_dome", (0, 0, SENSOR_TO_DOME_CENTRE_M)))
+        # The half-sphere sits on +z of the dome frame; a whole sphere of the dome's radius is
+        # the primitive for visual and collision (the kinematics reads the radius from it).
         dome = (f'<sphere radius="{DOME_RADIUS_M:g}"/>', (0, 0, 0), (0, 0, 0), "elastomer_white")
         out.append(link(f"{finger}_dome", [dome]))
+        # Camera frame: OpenCV optical axes (z forward, y = image down = sensor +x).
         out.append(
-            fixed_joint(f"{finger}_camera_joint", f"{finger}_dome", f"{finger}_camera", (0, 0, -CAMERA_BEHIND_DOME_CENTRE_M))
+            fixed_joint(f"{finger}_camera_joint", sensor, f"{finger}_camera", (0, 0, SENSOR_TO_CAMERA_M), (0, 0, -HALF_PI))
         )
         out.append(link(f"{finger}_camera"))
     return "".join(out)

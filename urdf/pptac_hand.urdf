@@ -51,13 +51,13 @@
   </link>
   <link name="index_dip_link">
     <visual>
-      <origin xyz="0.015 -0.00705 0.0065" rpy="0 1.197052108 -0.4393608873"/>
-      <geometry><cylinder radius="0.01" length="0.0356"/></geometry>
+      <origin xyz="0.012 -0.00705 0.0065" rpy="0 1.133869999 -0.5311776192"/>
+      <geometry><cylinder radius="0.01" length="0.0307"/></geometry>
       <material name="servo_black"/>
     </visual>
     <collision>
-      <origin xyz="0.015 -0.00705 0.0065" rpy="0 1.197052108 -0.4393608873"/>
-      <geometry><cylinder radius="0.01" length="0.0356"/></geometry>
+      <origin xyz="0.012 -0.00705 0.0065" rpy="0 1.133869999 -0.5311776192"/>
+      <geometry><cylinder radius="0.01" length="0.0307"/></geometry>
     </collision>
   </link>
   <joint name="index_mcp2" type="revolute">
@@ -88,25 +88,31 @@
     <axis xyz="0 1 0"/>
     <limit lower="-0.366" upper="2.042" effort="0.93" velocity="10.8"/>
   </joint>
-  <joint name="index_dome_joint" type="fixed">
-    <origin xyz="0.03 -0.0141 0.013" rpy="-1.570796327 0 -1.570796327"/>
+  <joint name="index_sensor_joint" type="fixed">
+    <origin xyz="0.024 -0.0141 0.013" rpy="0 1.570796327 0"/>
     <parent link="index_dip_link"/>
+    <child link="index_sensor"/>
+  </joint>
+  <link name="index_sensor"/>
+  <joint name="index_dome_joint" type="fixed">
+    <origin xyz="0 0 0.006" rpy="0 0 0"/>
+    <parent link="index_sensor"/>
     <child link="index_dome"/>
   </joint>
   <link name="index_dome">
     <visual>
       <origin xyz="0 0 0" rpy="0 0 0"/>
-      <geometry><sphere radius="0.02"/></geometry>
+      <geometry><sphere radius="0.0151"/></geometry>
       <material name="elastomer_white"/>
     </visual>
     <collision>
       <origin xyz="0 0 0" rpy="0 0 0"/>
-      <geometry><sphere radius="0.02"/></geometry>
+      <geometry><sphere radius="0.0151"/></geometry>
     </collision>
   </link>
   <joint name="index_camera_joint" type="fixed">
-    <origin xyz="0 0 -0.006" rpy="0 0 0"/>
-    <parent link="index_dome"/>
+    <origin xyz="0 0 -0.0071" rpy="0 0 -1.570796327"/>
+    <parent link="index_sensor"/>
     <child link="index_camera"/>
   </joint>
   <link name="index_camera"/>
@@ -145,13 +151,13 @@
   </link>
   <link name="middle_dip_link">
     <visual>
-      <origin xyz="0.015 -0.00705 0.0065" rpy="0 1.197052108 -0.4393608873"/>
-      <geometry><cylinder radius="0.01" length="0.0356"/></geometry>
+      <origin xyz="0.012 -0.00705 0.0065" rpy="0 1.133869999 -0.5311776192"/>
+      <geometry><cylinder radius="0.01" length="0.0307"/></geometry>
       <material name="servo_black"/>
     </visual>
     <collision>
-      <origin xyz="0.015 -0.00705 0.0065" rpy="0 1.197052108 -0.4393608873"/>
-      <geometry><cylinder radius="0.01" length="0.0356"/></geometry>
+      <origin xyz="0.012 -0.00705 0.0065" rpy="0 1.133869999 -0.5311776192"/>
+      <geometry><cylinder radius="0.01" length="0.0307"/></geometry>
     </collision>
   </link>
   <joint name="middle_mcp2" type="revolute">
@@ -182,25 +188,31 @@
     <axis xyz="0 1 0"/>
     <limit lower="-0.366" upper="2.042" effort="0.93" velocity="10.8"/>
   </joint>
-  <joint name="middle_dome_joint" type="fixed">
-    <origin xyz="0.03 -0.0141 0.013" rpy="-1.570796327 0 -1.570796327"/>
+  <joint name="middle_sensor_joint" type="fixed">
+    <origin xyz="0.024 -0.0141 0.013" rpy="0 1.570796327 0"/>
     <parent link="middle_dip_link"/>
+    <child link="middle_sensor"/>
+  </joint>
+  <link name="middle_sensor"/>
+  <joint name="middle_dome_joint" type="fixed">
+    <origin xyz="0 0 0.006" rpy="0 0 0"/>
+    <parent link="middle_sensor"/>
     <child link="middle_dome"/>
   </joint>
   <link name="middle_dome">
     <visual>
       <origin xyz="0 0 0" rpy="0 0 0"/>
-      <geometry><sphere radius="0.02"/></geometry>
+      <geometry><sphere radius="0.0151"/></geometry>
       <material name="elastomer_white"/>
     </visual>
     <collision>
       <origin xyz="0 0 0" rpy="0 0 0"/>
-      <geometry><sphere radius="0.02"/></geometry>
+      <geometry><sphere radius="0.0151"/></geometry>
     </collision>
   </link>
   <joint name="middle_camera_joint" type="fixed">
-    <origin xyz="0 0 -0.006" rpy="0 0 0"/>
-    <parent link="middle_dome"/>
+    <origin xyz="0 0 -0.0071" rpy="0 0 -1.570796327"/>
+    <parent link="middle_sensor"/>
     <child link="middle_camera"/>
   </joint>
   <link name="middle_camera"/>
@@ -239,13 +251,13 @@
   </link>
   <link name="ring_dip_link">
     <visual>
-      <origin xyz="0.015 -0.00705 0.0065" rpy="0 1.197052108 -0.4393608873"/>
-      <geometry><cylinder radius="0.01" length="0.0356"/></geometry>
+      <origin xyz="0.012 -0.00705 0.0065" rpy="0 1.133869999 -0.5311776192"/>
+      <geometry><cylinder radius="0.01" length="0.0307"/></geometry>
       <material name="servo_black"/>
     </visual>
     <collision>
-      <origin xyz="0.015 -0.00705 0.0065" rpy="0 1.197052108 -0.4393608873"/>
-      <geometry><cylinder radius="0.01" length="0.0356"/></geometry>
+      <origin xyz="0.012 -0.00705 0.0065" rpy="0 1.133869999 -0.5311776192"/>
+      <geometry><cylinder radius="0.01" length="0.0307"/></geometry>
     </collision>
   </link>
   <joint name="ring_mcp2" type="revolute">
@@ -276,25 +288,31 @@
     <axis xyz="0 1 0"/>
     <limit lower="-0.366" upper="2.042" effort="0.93" velocity="10.8"/>
   </joint>
-  <joint name="ring_dome_joint" type="fixed">
-    <origin xyz="0.03 -0.0141 0.013" rpy="-1.570796327 0 -1.570796327"/>
+  <joint name="ring_sensor_joint" type="fixed">
+    <origin xyz="0.024 -0.0141 0.013" rpy="0 1.570796327 0"/>
     <parent link="ring_dip_link"/>
+    <child link="ring_sensor"/>
+  </joint>
+  <link name="ring_sensor"/>
+  <joint name="ring_dome_joint" type="fixed">
+    <origin xyz="0 0 0.006" rpy="0 0 0"/>
+    <parent link="ring_sensor"/>
     <child link="ring_dome"/>
   </joint>
   <link name="ring_dome">
     <visual>
       <origin xyz="0 0 0" rpy="0 0 0"/>
-      <geometry><sphere radius="0.02"/></geometry>
+      <geometry><sphere radius="0.0151"/></geometry>
       <material name="elastomer_white"/>
     </visual>
     <collision>
       <origin xyz="0 0 0" rpy="0 0 0"/>
-      <geometry><sphere radius="0.02"/></geometry>
+      <geometry><sphere radius="0.0151"/></geometry>
     </collision>
   </link>
   <joint name="ring_camera_joint" type="fixed">
-    <origin xyz="0 0 -0.006" rpy="0 0 0"/>
-    <parent link="ring_dome"/>
+    <origin xyz="0 0 -0.0071" rpy="0 0 -1.570796327"/>
+    <parent link="ring_sensor"/>
     <child link="ring_camera"/>
   </joint>
   <link name="ring_camera"/>
@@ -333,13 +351,13 @@
   </link>
   <link name="thumb_ip_link">
     <visual>
-      <origin xyz="0 0.015 0" rpy="0 1.570796327 1.570796327"/>
-      <geometry><cylinder radius="0.01" length="0.0300"/></geometry>
+      <origin xyz="0 0.012 0" rpy="0 1.570796327 1.570796327"/>
+      <geometry><cylinder radius="0.01" length="0.0240"/></geometry>
       <material name="servo_black"/>
     </visual>
     <collision>
-      <origin xyz="0 0.015 0" rpy="0 1.570796327 1.570796327"/>
-      <geometry><cylinder radius="0.01" length="0.0300"/></geometry>
+      <origin xyz="0 0.012 0" rpy="0 1.570796327 1.570796327"/>
+      <geometry><cylinder radius="0.01" length="0.0240"/></geometry>
     </collision>
   </link>
   <joint name="thumb_cmc" type="revolute">
@@ -370,25 +388,31 @@
     <axis xyz="0 0 -1"/>
     <limit lower="-1.34" upper="1.88" effort="0.93" velocity="10.8"/>
   </joint>
-  <joint name="thumb_dome_joint" type="fixed">
-    <origin xyz="0 0.03 0" rpy="0 -1.570796327 -1.570796327"/>
+  <joint name="thumb_sensor_joint" type="fixed">
+    <origin xyz="0 0.024 0" rpy="-1.570796327 0 0"/>
     <parent link="thumb_ip_link"/>
+    <child link="thumb_sensor"/>
+  </joint>
+  <link name="thumb_sensor"/>
+  <joint name="thumb_dome_joint" type="fixed">
+    <origin xyz="0 0 0.006" rpy="0 0 0"/>
+    <parent link="thumb_sensor"/>
     <child link="thumb_dome"/>
   </joint>
   <link name="thumb_dome">
     <visual>
       <origin xyz="0 0 0" rpy="0 0 0"/>
-      <geometry><sphere radius="0.02"/></geometry>
+      <geometry><sphere radius="0.0151"/></geometry>
       <material name="elastomer_white"/>
     </visual>
     <collision>
       <origin xyz="0 0 0" rpy="0 0 0"/>
-      <geometry><sphere radius="0.02"/></geometry>
+      <geometry><sphere radius="0.0151"/></geometry>
     </collision>
   </link>
   <joint name="thumb_camera_joint" type="fixed">
-    <origin xyz="0 0 -0.006" rpy="0 0 0"/>
-    <parent link="thumb_dome"/>
+    <origin xyz="0 0 -0.0071" rpy="0 0 -1.570796327"/>
+    <parent link="thumb_sensor"/>
     <child link="thumb_camera"/>
   </joint>
   <link name="thumb_camera"/>

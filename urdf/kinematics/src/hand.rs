@@ -49,6 +49,7 @@ pub struct HandKinematics {
     joints: [JointNode; JOINT_COUNT],
     /// Joint indices of each finger from the wrist side to the distal link.
     chains: [[usize; CHAIN_LENGTH]; FINGER_COUNT],
+    distal_from_sensor: [Isometry3<f64>; FINGER_COUNT],
     distal_from_dome: [Isometry3<f64>; FINGER_COUNT],
     distal_from_camera: [Isometry3<f64>; FINGER_COUNT],
     dome_radius_m: [f64; FINGER_COUNT],
@@ -76,15 +77,20 @@ pub struct HandPose {
     /// ring, thumb) the origins of its 2nd, 3rd and 4th joint then its fingertip (dome apex);
     /// the palm origin last. Names: [`HandKinematics::keypoint_names`].
     pub keypoint_world_m: [Point3<f64>; KEYPOINT_COUNT],
-    /// Contact frame of each dome: origin at the dome (hemisphere) centre, z along the dome
-    /// axis pointing out of the elastomer, y towards the palmar side. [`Finger::ALL`] order.
+    /// R-Tac sensor frame of each finger, in metres (the calibration crate's sensor frame, which
+    /// is in millimetres): origin on the dome axis at the sensor body's bottom face, z along the
+    /// dome axis out of the elastomer, x towards the finger's palmar side. [`Finger::ALL`] order.
+    pub world_from_sensor: [Isometry3<f64>; FINGER_COUNT],
+    /// Contact frame of each dome: the sensor frame moved along z to the dome (hemisphere)
+    /// centre. [`Finger::ALL`] order.
     pub world_from_dome: [Isometry3<f64>; FINGER_COUNT],
     /// Dome centres, metres ([`Finger::ALL`] order).
     pub dome_centre_world_m: [Point3<f64>; FINGER_COUNT],
     /// Dome axes (unit, outwards; [`Finger::ALL`] order).
     pub dome_axis_world: [Unit<Vector3<f64>>; FINGER_COUNT],
     /// Camera frames, OpenCV optical convention (z forward along the dome axis, x right,
-    /// y down in the image; image down is the finger's palmar side). [`Finger::ALL`] order.
+    /// y down in the image; image down is the sensor's +x, the finger's palmar side).
+    /// [`Finger::ALL`] order.
     pub world_from_camera: [Isometry3<f64>; FINGER_COUNT],
 }
 
@@ -97,6 +103,7 @@ impl Default for HandPose {
             joint_origin_world_m: [Point3::origin(); JOINT_COUNT],
             joint_axis_world: [Vector3::z_axis(); JOINT_COUNT],
             keypoint_world_m: [Point3::origin(); KEYPOINT_COUNT],
+            world_from_sensor: [Isometry3::identity(); FINGER_COUNT],
             world_from_dome: [Isometry3::identity(); FINGER_COUNT],
             dome_centre_world_m: [Point3::origin(); FINGER_COUNT],
             dome_axis_world: [Vector3::z_axis(); FINGER_COUNT],
@@ -109,6 +116,11 @@ impl HandPose {
     /// The contact frame of one finger's dome (see [`HandPose::world_from_dome`]).
     pub fn dome(&self, finger: Finger) -> &Isometry3<f64> {
         &self.world_from_dome[finger.index()]
+    }
+
+    /// One finger's R-Tac sensor frame (see [`HandPose::world_from_sensor`]).
+    pub fn sensor(&self, finger: Finger) -> &Isometry3<f64> {
+        &self.world_from_sensor[finger.index()]
     }
 
     /// One finger's camera frame (see [`HandPose::world_from_camera`]).
@@ -149,8 +161,8 @@ impl HandKinematics {
     }
 
     /// Builds the model from a URDF holding the 16 joints of `pptac_devices::JOINTS`, a
-    /// `palm` link, and per finger fixed links `<finger>_dome` (with a sphere collision of
-    /// the dome's radius) and `<finger>_camera` below the finger's last joint. `wrist_link`
+    /// `palm` link, and per finger fixed links `<finger>_sensor`, `<finger>_dome` (with a
+    /// sphere collision of the dome's radius) and `<finger>_camera` below its last joint. `wrist_link`
     /// is the frame [`HandKinematics::forward`] takes the pose of (`palm` for the hand alone).
     pub fn from_urdf(robot: &Robot, wrist_link: &str) -> Result<Self, KinematicsError> {
         let tree = UrdfTree::new(robot);
@@ -190,6 +202,7 @@ impl HandKinematics {
         }
 
         let mut chains = [[0; CHAIN_LENGTH]; FINGER_COUNT];
+        let mut distal_from_sensor = [Isometry3::identity(); FINGER_COUNT];
         let mut distal_from_dome = [Isometry3::identity(); FINGER_COUNT];
         let mut distal_from_camera = [Isometry3::identity(); FINGER_COUNT];
         let mut dome_radius_m = [0.0; FINGER_COUNT];
@@ -197,8 +210,10 @@ impl HandKinematics {
             let f = finger.index();
             chains[f] = serial_chain(finger, &parents)?;
             let distal_link = joint_urdf[chains[f][CHAIN_LENGTH - 1]].child.link.as_str();
-            let dome_link = format!("{}_dome", finger.name());
-            let camera_link = format!("{}_camera", finger.name());
+            let frame = |suffix: &str| format!("{}_{suffix}", finger.name());
+            let dome_link = frame("dome");
+            let camera_link = frame("camera");
+            distal_from_sensor[f] = below_distal(&tree, robot, &frame("sensor"), distal_link)?;
             distal_from_dome[f] = below_distal(&tree, robot, &dome_link, distal_link)?;
             distal_from_camera[f] = below_distal(&tree, robot, &camera_link, distal_link)?;
             dome_radius_m[f] = dome_sphere_radius(robot, &dome_link)?;
@@ -220,6 +235,7 @@ impl HandKinematics {
         Ok(Self {
             joints,
             chains,
+            distal_from_sensor,
             distal_from_dome,
             distal_from_camera,
             dome_radius_m,
@@ -286,6 +302,7 @@ impl HandKinematics {
             let world_from_dome = world_from_parent * self.distal_from_dome[f];
             let dome_centre = Point3::from(world_from_dome.translation.vector);
             let dome_axis = Unit::new_unchecked(world_from_dome.rotation * Vector3::z());
+            out.world_from_sensor[f] = world_from_parent * self.distal_from_sensor[f];
             out.world_from_dome[f] = world_from_dome;
             out.dome_centre_world_m[f] = dome_centre;
             out.dome_axis_world[f] = dome_axis;

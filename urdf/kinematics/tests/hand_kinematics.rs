@@ -52,11 +52,11 @@ fn open_hand_points_fingers_along_palm_x_and_thumb_along_palm_y() {
     }
     assert!(centre(Finger::Middle).z.abs() < 1e-9);
     assert!(centre(Finger::Middle).y.abs() < 1e-9);
-    // Dome centre 30 mm beyond the DIP axis; fingertip = apex, one radius further.
+    // Dome centre 30 mm beyond the DIP axis; fingertip = apex, one radius (15.1 mm) further.
     let dip = pose.joint_origin_world_m[joint("index_dip")];
     assert!((centre(Finger::Index).x - dip.x - 0.030).abs() < 1e-9);
     let tip = pose.keypoint_world_m[3];
-    assert!((tip - centre(Finger::Index) - Vector3::new(0.020, 0.0, 0.0)).norm() < 1e-9);
+    assert!((tip - centre(Finger::Index) - Vector3::new(0.0151, 0.0, 0.0)).norm() < 1e-9);
 }
 
 #[test]
@@ -92,23 +92,44 @@ fn positive_flexion_closes_fingers_towards_the_palm() {
     );
 }
 
+/// The R-Tac's nominal `camera_from_sensor` of the calibration crate
+/// (`pptac_calibration::rtac_nominal_camera_from_sensor`, there in mm): the camera on the axis
+/// 7.1 mm below the sensor origin, turned +90 degrees about z.
+fn nominal_camera_from_sensor() -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::new(0.0, 0.0, 0.0071),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), FRAC_PI_2),
+    )
+}
+
 #[test]
-fn cameras_sit_on_the_dome_axis_behind_the_centre_looking_out() {
+fn sensor_dome_and_camera_frames_are_the_r_tac_s() {
     let hand = hand_alone();
     let mut sampler = common::Sampler::new(11);
     for _ in 0..10 {
         let pose = forward(&hand, &sampler.pose(), &sampler.hand_q());
         for finger in Finger::ALL {
             let f = finger.index();
-            let camera = pose.world_from_camera[f];
+            let camera_from_sensor = pose.camera(finger).inverse() * pose.sensor(finger);
+            let error = nominal_camera_from_sensor().inverse() * camera_from_sensor;
+            assert!(error.translation.vector.norm() < 1e-9, "{finger}");
+            assert!(error.rotation.angle() < 1e-9, "{finger}");
+            // The dome frame is the sensor frame 6 mm up its axis; the camera looks out along it.
+            let sensor_from_dome = pose.sensor(finger).inverse() * pose.dome(finger);
+            assert!(
+                (sensor_from_dome.translation.vector - Vector3::new(0.0, 0.0, 0.006)).norm() < 1e-9
+            );
+            assert!(sensor_from_dome.rotation.angle() < 1e-9);
             let axis = pose.dome_axis_world[f].into_inner();
-            let look = camera.rotation * Vector3::z();
-            assert!((look - axis).norm() < 1e-9);
-            let offset = pose.dome_centre_world_m[f] - Point3::from(camera.translation.vector);
-            assert!((offset - axis * 0.006).norm() < 1e-9, "{finger}: {offset}");
+            assert!((pose.camera(finger).rotation * Vector3::z() - axis).norm() < 1e-9);
             assert_eq!(pose.dome(finger), &pose.world_from_dome[f]);
         }
     }
+    // Image down (camera +y) and sensor +x point to the palmar side (-z of the palm for the
+    // open index finger).
+    let open = forward(&hand, &Isometry3::identity(), &[0.0; JOINT_COUNT]);
+    let down = open.camera(Finger::Index).rotation * Vector3::y();
+    assert!((down + Vector3::z()).norm() < 1e-9, "{down}");
 }
 
 #[test]
@@ -235,7 +256,7 @@ fn joint_limits_come_from_the_urdf() {
         assert_eq!(*limits, (spec.lower_rad, spec.upper_rad), "{}", spec.name);
     }
     for finger in Finger::ALL {
-        assert_eq!(hand.dome_radius_m(finger), 0.020);
+        assert_eq!(hand.dome_radius_m(finger), 0.0151);
     }
     let chain: Vec<&str> = hand
         .chain(Finger::Index)
