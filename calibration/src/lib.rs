@@ -38,7 +38,9 @@ pub use io::{
     write_npy_f32,
 };
 pub use pnp::{PnpError, PnpSolution, solve_pnp};
-pub use reconstruct::{FrameSummary, ReconstructError, ReconstructionBuffers, Reconstructor};
+pub use reconstruct::{
+    FrameSummary, ReconstructError, ReconstructionBuffers, Reconstructor, ReferenceMaskConfig,
+};
 pub use surface::{SurfaceProjection, rtac_nominal_camera_from_sensor};
 
 #[cfg(test)]

@@ -87,7 +87,12 @@ pub struct ReconstructionBuffers {
     pub contact_pixels: Vec<u32>,
     /// Pixels rewritten in the last frame (contact and their neighbours).
     touched: Vec<u32>,
-    candidates: Vec<u32>,
+    /// (pixel, sum of the nine I_delta values) of the pixels in contact.
+    hits: Vec<(u32, i32)>,
+    /// Scratch: one row of I_delta and three rows of horizontal 3-sums.
+    row_delta: Vec<i16>,
+    row_sums: Vec<i16>,
+    box_row: Vec<i16>,
     stamp: Vec<u32>,
     frame_counter: u32,
 }
@@ -98,26 +103,54 @@ pub struct Reconstructor {
     width: u32,
     height: u32,
     reference: Vec<u8>,
-    /// Reference where the pixel is usable, 0 elsewhere (so that no pixel outside can pass
-    /// the candidate test: 0 - frame saturates to 0).
-    reference_usable: Vec<u8>,
     usable: Vec<bool>,
+    /// `usable` as 0/1 bytes (for the vectorised scan).
+    usable_u8: Vec<u8>,
     surface_points: Vec<[f32; 3]>,
     rays_sensor: Vec<[f32; 3]>,
     reference_normals: Vec<[f32; 3]>,
     pixel_area_mm2: Vec<f32>,
     /// Depth for each sum of nine I_delta values (0 ..= 9 * 255), mm.
     depth_by_sum: Vec<f32>,
-    contact_sum_threshold: i32,
-    candidate_level: u8,
+    contact_sum_threshold: i16,
     force_n_per_mm: f32,
-    glare_level: u8,
+    mask_config: ReferenceMaskConfig,
     region: Option<DomeImageRegion>,
     geometric_mask: Vec<bool>,
 }
 
-/// Reference pixels at or above this are LED glare: never counted as contact.
-pub const GLARE_LEVEL: u8 = 250;
+/// Which pixels of the reference frame can show contact. On the real sensor the LED glare
+/// segments and the dark notches of the LED ring have sharp edges that move by a pixel
+/// between frames; their I_delta is large without any contact.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ReferenceMaskConfig {
+    /// Reference pixels at or above this are LED glare, grey level.
+    pub glare_level: u8,
+    /// Pixels within this distance of glare are excluded, px (Chebyshev).
+    pub glare_margin_px: usize,
+    /// Pixels whose reference varies by more than this over the surrounding window are on an
+    /// edge and excluded, grey levels.
+    pub max_edge_range: u8,
+    /// Half size of that window, px (2 = 5x5).
+    pub edge_window_half_px: usize,
+    /// Reference pixels darker than this are excluded (they cannot darken further), grey level.
+    pub min_level: u8,
+}
+
+impl Default for ReferenceMaskConfig {
+    fn default() -> Self {
+        // Chosen on the real sensor-1 captures: with these, 1 of 70 500 contact pixels over
+        // the 30 jig captures lies away from the pins; without the glare margin and the edge
+        // test, 18 000 of 89 000 do.
+        Self {
+            glare_level: 250,
+            glare_margin_px: 3,
+            max_edge_range: 40,
+            edge_window_half_px: 2,
+            min_level: 20,
+        }
+    }
+}
 
 const NAN3: [f32; 3] = [f32::NAN; 3];
 
@@ -216,19 +249,18 @@ impl Reconstructor {
             width,
             height,
             reference: Vec::new(),
-            reference_usable: Vec::new(),
             usable: Vec::new(),
+            usable_u8: Vec::new(),
             surface_points,
             rays_sensor,
             reference_normals,
             pixel_area_mm2,
             depth_by_sum,
-            contact_sum_threshold: (9.0 * depth_table.contact_threshold).ceil().max(1.0) as i32,
-            candidate_level: (depth_table.contact_threshold / 2.0)
-                .floor()
-                .clamp(1.0, 255.0) as u8,
+            contact_sum_threshold: (9.0 * depth_table.contact_threshold)
+                .ceil()
+                .clamp(1.0, 9.0 * 255.0) as i16,
             force_n_per_mm: force_n_per_mm as f32,
-            glare_level: GLARE_LEVEL,
+            mask_config: ReferenceMaskConfig::default(),
             region,
             geometric_mask,
         };
@@ -240,18 +272,23 @@ impl Reconstructor {
     pub fn set_reference(&mut self, reference: &[u8]) -> Result<(), ReconstructError> {
         self.check_size("reference", reference.len())?;
         self.reference = reference.to_vec();
-        self.usable = self
-            .geometric_mask
-            .iter()
-            .zip(reference)
-            .map(|(m, r)| *m && *r < self.glare_level)
-            .collect();
-        self.reference_usable = reference
-            .iter()
-            .zip(&self.usable)
-            .map(|(r, u)| if *u { *r } else { 0 })
-            .collect();
+        self.usable = reference_usable(
+            reference,
+            &self.geometric_mask,
+            self.width as usize,
+            self.height as usize,
+            &self.mask_config,
+        );
+        self.usable_u8 = self.usable.iter().map(|u| u8::from(*u)).collect();
         Ok(())
+    }
+
+    /// Changes which reference pixels are used (recomputed from the current reference).
+    pub fn set_mask_config(&mut self, config: ReferenceMaskConfig) {
+        self.mask_config = config;
+        let reference = std::mem::take(&mut self.reference);
+        // Same size as before: cannot fail.
+        let _ = self.set_reference(&reference);
     }
 
     fn check_size(&self, what: &'static str, got: usize) -> Result<(), ReconstructError> {
@@ -317,7 +354,10 @@ impl Reconstructor {
                 .collect(),
             contact_pixels: Vec::with_capacity(count / 8),
             touched: Vec::with_capacity(count / 8),
-            candidates: Vec::with_capacity(count / 8),
+            hits: Vec::with_capacity(count / 8),
+            row_delta: vec![0; self.width as usize],
+            row_sums: vec![0; 3 * self.width as usize],
+            box_row: vec![0; self.width as usize],
             stamp: vec![0; count],
             frame_counter: 0,
         }
@@ -353,14 +393,13 @@ impl Reconstructor {
         }
         out.touched.clear();
         out.contact_pixels.clear();
-        out.candidates.clear();
+        out.hits.clear();
         out.frame_counter = out.frame_counter.wrapping_add(1);
         if out.frame_counter == 0 {
             out.stamp.iter_mut().for_each(|s| *s = 0);
             out.frame_counter = 1;
         }
-        self.find_candidates(frame, &mut out.candidates);
-        let w = self.width as usize;
+        self.scan_box_sums(frame, out);
         let max_sum = self.depth_by_sum.len() as i32 - 1;
         let mut summary = FrameSummary {
             contact_centroid_sensor_mm: [f32::NAN; 3],
@@ -368,19 +407,8 @@ impl Reconstructor {
         };
         let mut centroid = [0.0_f32; 3];
         let mut centroid_weight = 0.0_f32;
-        for &candidate in &out.candidates {
-            let i = candidate as usize;
-            let mut sum = 0i32;
-            for row in [i - w, i, i + w] {
-                sum += self.reference[row - 1..=row + 1]
-                    .iter()
-                    .zip(&frame[row - 1..=row + 1])
-                    .map(|(r, f)| i32::from(*r) - i32::from(*f))
-                    .sum::<i32>();
-            }
-            if sum < self.contact_sum_threshold {
-                continue;
-            }
+        for &(pixel, sum) in &out.hits {
+            let i = pixel as usize;
             let depth = self.depth_by_sum[sum.min(max_sum) as usize];
             if depth <= 0.0 {
                 continue;
@@ -392,7 +420,7 @@ impl Reconstructor {
                 s[1] - depth * r[1],
                 s[2] - depth * r[2],
             ];
-            out.contact_pixels.push(candidate);
+            out.contact_pixels.push(pixel);
             summary.deformation_depth_mm = summary.deformation_depth_mm.max(depth);
             summary.contact_area_mm2 += self.pixel_area_mm2[i];
             for (c, s) in centroid.iter_mut().zip(s) {
@@ -406,6 +434,7 @@ impl Reconstructor {
             summary.contact_centroid_sensor_mm = centroid.map(|c| c / centroid_weight);
         }
         // Normals of the contact pixels and their 4-neighbours (whose differences changed).
+        let w = self.width as usize;
         let stamp = out.frame_counter;
         for k in 0..out.contact_pixels.len() {
             let i = out.contact_pixels[k] as usize;
@@ -421,33 +450,58 @@ impl Reconstructor {
         Ok(summary)
     }
 
-    /// Pixels whose raw I_delta reaches half the contact threshold (cheap pre-filter).
-    fn find_candidates(&self, frame: &[u8], candidates: &mut Vec<u32>) {
+    /// Finds the usable pixels whose 3x3 sum of I_delta reaches the contact threshold, with
+    /// their sums, into `out.hits`. Row by row: I_delta, horizontal 3-sums (three rows kept),
+    /// vertical sum, threshold; all in i16 slices that the compiler vectorises. Only chunks of
+    /// 64 pixels holding a hit are walked pixel by pixel.
+    fn scan_box_sums(&self, frame: &[u8], out: &mut ReconstructionBuffers) {
         const CHUNK: usize = 64;
-        let level = self.candidate_level;
-        let reference = &self.reference_usable;
-        let full = reference.len() / CHUNK * CHUNK;
-        for (chunk, (r, f)) in reference[..full]
-            .chunks_exact(CHUNK)
-            .zip(frame[..full].chunks_exact(CHUNK))
-            .enumerate()
-        {
-            // Branch-free test of the whole chunk first (vectorises); most chunks are empty.
-            let any = r
-                .iter()
-                .zip(f)
-                .fold(false, |acc, (r, f)| acc | (r.saturating_sub(*f) >= level));
-            if any {
-                for k in 0..CHUNK {
-                    if r[k].saturating_sub(f[k]) >= level {
-                        candidates.push((chunk * CHUNK + k) as u32);
+        let (w, h) = (self.width as usize, self.height as usize);
+        let threshold = self.contact_sum_threshold;
+        let (first, rest) = out.row_sums.split_at_mut(w);
+        let (second, third) = rest.split_at_mut(w);
+        let slots = [first, second, third];
+        let delta = &mut out.row_delta;
+        for row in 0..2.min(h) {
+            horizontal_sums(
+                &self.reference[row * w..(row + 1) * w],
+                &frame[row * w..(row + 1) * w],
+                delta,
+                slots[row],
+            );
+        }
+        for v in 1..h.saturating_sub(1) {
+            let next = v + 1;
+            horizontal_sums(
+                &self.reference[next * w..(next + 1) * w],
+                &frame[next * w..(next + 1) * w],
+                delta,
+                slots[next % 3],
+            );
+            let (above, middle, below) = (&*slots[(v - 1) % 3], &*slots[v % 3], &*slots[next % 3]);
+            for (((b, a), m), c) in out.box_row.iter_mut().zip(above).zip(middle).zip(below) {
+                *b = a + m + c;
+            }
+            let usable = &self.usable_u8[v * w..(v + 1) * w];
+            for (chunk, (sums, usable)) in out
+                .box_row
+                .chunks(CHUNK)
+                .zip(usable.chunks(CHUNK))
+                .enumerate()
+            {
+                let any = sums
+                    .iter()
+                    .zip(usable)
+                    .fold(0u8, |acc, (s, u)| acc | (u8::from(*s >= threshold) & u));
+                if any == 0 {
+                    continue;
+                }
+                for (k, (s, u)) in sums.iter().zip(usable).enumerate() {
+                    if *u != 0 && *s >= threshold {
+                        let pixel = v * w + chunk * CHUNK + k;
+                        out.hits.push((pixel as u32, i32::from(*s)));
                     }
                 }
-            }
-        }
-        for i in full..reference.len() {
-            if reference[i].saturating_sub(frame[i]) >= level {
-                candidates.push(i as u32);
             }
         }
     }
@@ -476,6 +530,77 @@ impl Reconstructor {
         let summary = self.reconstruct_into(frame, &mut buffers)?;
         Ok((buffers, summary))
     }
+}
+
+/// The usable pixels: `geometric` and, in the reference, not glare (nor near it), not on a
+/// sharp edge, not too dark.
+fn reference_usable(
+    reference: &[u8],
+    geometric: &[bool],
+    width: usize,
+    height: usize,
+    config: &ReferenceMaskConfig,
+) -> Vec<bool> {
+    let window_extremes = |half: usize, pick_max: bool| -> Vec<u8> {
+        // Separable max (or min) filter over a (2 half + 1)^2 window.
+        let pick = |a: u8, b: u8| if pick_max { a.max(b) } else { a.min(b) };
+        let mut rows = vec![0u8; reference.len()];
+        for v in 0..height {
+            for u in 0..width {
+                let lo = u.saturating_sub(half);
+                let hi = (u + half).min(width - 1);
+                rows[v * width + u] = reference[v * width + lo..=v * width + hi]
+                    .iter()
+                    .copied()
+                    .reduce(pick)
+                    .unwrap_or(0);
+            }
+        }
+        let mut out = vec![0u8; reference.len()];
+        for v in 0..height {
+            for u in 0..width {
+                let lo = v.saturating_sub(half);
+                let hi = (v + half).min(height - 1);
+                out[v * width + u] = (lo..=hi)
+                    .map(|r| rows[r * width + u])
+                    .reduce(pick)
+                    .unwrap_or(0);
+            }
+        }
+        out
+    };
+    let near_glare = window_extremes(config.glare_margin_px, true);
+    let local_max = window_extremes(config.edge_window_half_px, true);
+    let local_min = window_extremes(config.edge_window_half_px, false);
+    (0..reference.len())
+        .map(|i| {
+            geometric[i]
+                && near_glare[i] < config.glare_level
+                && local_max[i] - local_min[i] <= config.max_edge_range
+                && reference[i] >= config.min_level
+        })
+        .collect()
+}
+
+/// `sums[u]` = I_delta(u - 1) + I_delta(u) + I_delta(u + 1) of one row (0 at both ends),
+/// with I_delta = reference - frame in `delta` (scratch).
+fn horizontal_sums(reference: &[u8], frame: &[u8], delta: &mut [i16], sums: &mut [i16]) {
+    for ((d, r), f) in delta.iter_mut().zip(reference).zip(frame) {
+        *d = i16::from(*r) - i16::from(*f);
+    }
+    let n = sums.len();
+    if n < 3 {
+        sums.iter_mut().for_each(|s| *s = 0);
+        return;
+    }
+    for (s, ((a, b), c)) in sums[1..n - 1]
+        .iter_mut()
+        .zip(delta.iter().zip(&delta[1..]).zip(&delta[2..]))
+    {
+        *s = a + b + c;
+    }
+    sums[0] = 0;
+    sums[n - 1] = 0;
 }
 
 /// Half the difference of the neighbours at `i - step` and `i + step` (one-sided where a

@@ -16,13 +16,19 @@ use pptac_calibration::{
     Reconstructor, SurfaceProjection, TriangleMesh, calibrate,
 };
 
+/// Writes straight to stderr: the test harness captures `eprintln!` of passing tests, and a
+/// skipped check must be seen.
+fn loud(message: &str) {
+    let _ = writeln!(std::io::stderr(), "{message}");
+}
+
 fn dataset() -> Option<PathBuf> {
     match std::env::var_os("PPTAC_RTAC_DATASET") {
         Some(dir) => Some(PathBuf::from(dir)),
         None => {
-            eprintln!(
+            loud(
                 "SKIPPED: PPTAC_RTAC_DATASET not set; point it at the real R-Tac calibration \
-                 folder (e.g. /work/shared/datasets/rtac-sensor1-calibration) to run this test"
+                 folder (e.g. /work/shared/datasets/rtac-sensor1-calibration) to run this test",
             );
             None
         }
@@ -55,9 +61,9 @@ fn opencv_solve_pnp(
     folder: &CalibrationFolder,
 ) -> Option<(Vector3<f64>, Vector3<f64>, f64)> {
     let Some(python) = std::env::var_os("PPTAC_PYTHON") else {
-        eprintln!(
+        loud(
             "OpenCV comparison did NOT run: PPTAC_PYTHON not set (a venv with \
-             calibration/scripts/requirements.txt installed)"
+             calibration/scripts/requirements.txt installed)",
         );
         return None;
     };
@@ -217,12 +223,27 @@ fn reconstruction_puts_pin_tips_near_their_holes() {
     let mut buffers = reconstructor.new_buffers();
     let mut depths = Vec::new();
     let mut distances = Vec::new();
+    let (mut stray_total, mut contact_total) = (0, 0);
     for ((file, image), detections) in folder.captures.iter().zip(&report.detections) {
         assert_eq!(file, &detections.file);
         let summary = reconstructor
             .reconstruct_into(image.as_raw(), &mut buffers)
             .unwrap();
         depths.push(summary.deformation_depth_mm);
+        // Contact must come from the pins, not from glare or rim edges.
+        let stray = buffers
+            .contact_pixels
+            .iter()
+            .filter(|&&i| {
+                let (u, v) = ((i % 640) as f64, (i / 640) as f64);
+                detections
+                    .imprints
+                    .iter()
+                    .all(|m| (m.u - u).hypot(m.v - v) > 25.0)
+            })
+            .count();
+        stray_total += stray;
+        contact_total += summary.contact_pixels;
         for imprint in &detections.imprints {
             let i = imprint.v.round() as usize * 640 + imprint.u.round() as usize;
             let p = buffers.points_sensor_mm[i];
@@ -245,6 +266,13 @@ fn reconstruction_puts_pin_tips_near_their_holes() {
         distances[distances.len() / 2],
         distances[distances.len() - 1],
         distances.len()
+    );
+    eprintln!(
+        "contact pixels: {contact_total}, of which {stray_total} farther than 25 px from a pin"
+    );
+    assert!(
+        stray_total * 100 < contact_total,
+        "{stray_total} stray contact pixels"
     );
     // The pins go 0.6 mm into the dome; the default table gives ~0.007 mm per grey level.
     assert!(depths[15] > 0.3 && depths[15] < 1.0);
