@@ -1,0 +1,223 @@
+//! Grasp-motion synthesis for the PP-Tac hand (the optimisation core; pure, no I/O).
+//!
+//! A motion is 100 frames. Each finger slides over its own terrain (a cubic spline of
+//! heights, [`Terrain`]); the nominal pinch ([`PinchMotion`]) moves the thumb and the fingers
+//! towards each other over the table while every dome is pressed into the surface by a target
+//! depth. Per frame, Levenberg-Marquardt solves the 16 hand joints, the wrist rotation and the
+//! wrist height (the wrist's x, y stay put) for
+//! `L = L_ee (dome centres to targets) + L_delta (joints near the initial pose)
+//!    + L_wrist (little wrist rotation and height change from the previous frame)`,
+//! within the joint limits, warm-started from the previous frame. See `docs/synth.md`.
+//!
+//! Units: metres, radians. Per-finger arrays follow `Finger::ALL` (thumb, index, middle,
+//! ring); joint arrays follow `pptac_devices::JOINTS`.
+
+mod solve;
+mod terrain;
+
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector2, Vector3};
+use pptac_devices::{Finger, JOINT_COUNT};
+use pptac_kinematics::{HandKinematics, HandPose};
+
+pub use solve::{FrameState, LossBreakdown, LossWeights, SolverOptions};
+pub use terrain::{
+    CONTROL_POINT_COUNT, CONTROL_SPACING_FRAMES, CubicSpline, MAX_TERRAIN_HEIGHT_M, Terrain,
+};
+
+use solve::{FrameProblem, Workspace};
+
+/// Frames of a synthesised motion.
+pub const FRAME_COUNT: usize = 100;
+
+/// The nominal pinch: where the hand starts, and how the fingertips move over the table.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PinchMotion {
+    /// Hand joints at the start (and the anchor of L_delta), radians, JOINTS order.
+    pub initial_q_rad: [f64; JOINT_COUNT],
+    /// Wrist (flange) orientation at the start.
+    pub initial_wrist_rotation: UnitQuaternion<f64>,
+    /// Wrist (flange) position at the start, metres; x and y stay fixed during the motion.
+    pub initial_wrist_position_m: Vector3<f64>,
+    /// How far the thumb and, opposite it, each finger slide towards each other, metres.
+    pub slide_m: f64,
+    /// How deep each dome is pressed into the surface (d_bar_tac), metres.
+    pub target_depth_m: f64,
+    /// Frames of the motion.
+    pub frame_count: usize,
+}
+
+impl PinchMotion {
+    /// The nominal pinch for `hand`: palm down and level (palm frame = world axes), fingers
+    /// pointing along world +x; fingers bent (MCP 0.7, PIP 0.7, DIP 0.3 rad) so that their
+    /// domes face the table, the thumb turned under the palm opposite the index finger (CMC
+    /// 1.0, CMC-2 1.5, MCP 0.5, IP 0.5 rad); the palm at the height where the lowest dome just
+    /// touches a flat table. The domes press 1.5 mm into the surface and slide 25 mm.
+    pub fn nominal(hand: &HandKinematics) -> Self {
+        let mut q = [0.0; JOINT_COUNT];
+        for finger in 0..3 {
+            q[4 * finger + 1] = 0.7; // MCP flexion
+            q[4 * finger + 2] = 0.7; // PIP
+            q[4 * finger + 3] = 0.3; // DIP
+        }
+        q[12..16].copy_from_slice(&[1.0, 1.5, 0.5, 0.5]);
+        let world_from_wrist_at_palm_height_0 = hand.wrist_from_palm().inverse();
+        let mut pose = HandPose::default();
+        hand.forward(&world_from_wrist_at_palm_height_0, &q, &mut pose);
+        let lowest_dome_bottom_m = Finger::ALL
+            .iter()
+            .map(|&f| pose.dome_centre_world_m[f.index()].z - hand.dome_radius_m(f))
+            .fold(f64::INFINITY, f64::min);
+        let mut initial_wrist_position_m = world_from_wrist_at_palm_height_0.translation.vector;
+        initial_wrist_position_m.z -= lowest_dome_bottom_m;
+        Self {
+            initial_q_rad: q,
+            initial_wrist_rotation: world_from_wrist_at_palm_height_0.rotation,
+            initial_wrist_position_m,
+            slide_m: 0.025,
+            target_depth_m: 0.0015,
+            frame_count: FRAME_COUNT,
+        }
+    }
+
+    /// The wrist pose at the start.
+    pub fn initial_world_from_wrist(&self) -> Isometry3<f64> {
+        Isometry3::from_parts(
+            Translation3::from(self.initial_wrist_position_m),
+            self.initial_wrist_rotation,
+        )
+    }
+
+    /// Dome-centre targets of every frame ([`Finger::ALL`] order, world frame, metres).
+    ///
+    /// Horizontal: each dome starts under its position in the initial pose; the thumb moves
+    /// `slide_m` towards the fingers' mean start, the fingers `slide_m` towards the thumb,
+    /// along the same horizontal line, with a smoothstep in time. Vertical: the surface height
+    /// under the finger plus the dome radius minus the target depth, so that the dome sphere
+    /// sinks `target_depth_m` into the surface.
+    pub fn dome_targets(&self, hand: &HandKinematics, terrain: &Terrain) -> Vec<[Point3<f64>; 4]> {
+        let mut pose = HandPose::default();
+        hand.forward(
+            &self.initial_world_from_wrist(),
+            &self.initial_q_rad,
+            &mut pose,
+        );
+        let start: [Vector2<f64>; 4] =
+            std::array::from_fn(|f| pose.dome_centre_world_m[f].coords.xy());
+        let thumb = start[Finger::Thumb.index()];
+        let fingers_mean = [Finger::Index, Finger::Middle, Finger::Ring]
+            .iter()
+            .map(|f| start[f.index()])
+            .sum::<Vector2<f64>>()
+            / 3.0;
+        let towards_fingers = (fingers_mean - thumb)
+            .try_normalize(1e-9)
+            .unwrap_or(Vector2::x());
+        let last = self.frame_count.saturating_sub(1).max(1) as f64;
+        (0..self.frame_count)
+            .map(|i| {
+                let t = i as f64 / last;
+                let progress = t * t * (3.0 - 2.0 * t);
+                std::array::from_fn(|f| {
+                    let finger = Finger::ALL[f];
+                    let direction = if finger == Finger::Thumb { 1.0 } else { -1.0 };
+                    let xy = start[f] + towards_fingers * (direction * self.slide_m * progress);
+                    let height = terrain.height_m(finger, i as f64) + hand.dome_radius_m(finger)
+                        - self.target_depth_m;
+                    Point3::new(xy.x, xy.y, height)
+                })
+            })
+            .collect()
+    }
+}
+
+/// One synthesised frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SynthFrame {
+    /// Hand joints, radians, JOINTS order (inside the limits).
+    pub q_rad: [f64; JOINT_COUNT],
+    /// The wrist (flange) pose.
+    pub world_from_wrist: Isometry3<f64>,
+    /// The wrist rotation's 6D representation (Zhou et al. 2019): the first two columns of
+    /// the rotation matrix, `[r00, r10, r20, r01, r11, r21]`.
+    pub wrist_rotation_6d: [f64; 6],
+    /// Wrist height above the table plane, metres.
+    pub wrist_height_m: f64,
+    /// Where each dome centre should be ([`Finger::ALL`] order), metres.
+    pub dome_target_world_m: [Point3<f64>; 4],
+    /// Where each dome centre is after the solve, metres.
+    pub dome_centre_world_m: [Point3<f64>; 4],
+    /// The weighted loss terms at the solution.
+    pub loss: LossBreakdown,
+    /// Levenberg-Marquardt iterations used.
+    pub iterations: usize,
+}
+
+impl SynthFrame {
+    /// Largest distance between a dome centre and its target, metres.
+    pub fn max_dome_error_m(&self) -> f64 {
+        self.dome_centre_world_m
+            .iter()
+            .zip(&self.dome_target_world_m)
+            .map(|(c, t)| (c - t).norm())
+            .fold(0.0, f64::max)
+    }
+}
+
+/// Synthesises the motion frame by frame (warm-started). Frame 0 starts from the motion's
+/// initial pose; its L_wrist anchor is that pose.
+pub fn synthesize(
+    hand: &HandKinematics,
+    motion: &PinchMotion,
+    terrain: &Terrain,
+    weights: &LossWeights,
+    options: &SolverOptions,
+) -> Vec<SynthFrame> {
+    let targets = motion.dome_targets(hand, terrain);
+    let xy = [
+        motion.initial_wrist_position_m.x,
+        motion.initial_wrist_position_m.y,
+    ];
+    let mut state = FrameState {
+        q_rad: motion.initial_q_rad,
+        wrist_rotation: motion.initial_wrist_rotation,
+        wrist_height_m: motion.initial_wrist_position_m.z,
+    };
+    let mut work = Workspace::default();
+    let mut pose = HandPose::default();
+    let mut frames = Vec::with_capacity(targets.len());
+    for frame_targets in &targets {
+        let problem = FrameProblem {
+            hand,
+            weights,
+            wrist_xy_m: xy,
+            dome_targets_m: frame_targets,
+            initial_q_rad: &motion.initial_q_rad,
+            previous_rotation: state.wrist_rotation,
+            previous_height_m: state.wrist_height_m,
+        };
+        let solution = problem.solve(state, options, &mut work);
+        state = solution.state;
+        let world_from_wrist = state.world_from_wrist(xy);
+        hand.forward(&world_from_wrist, &state.q_rad, &mut pose);
+        let rotation = state.wrist_rotation.to_rotation_matrix();
+        let m = rotation.matrix();
+        frames.push(SynthFrame {
+            q_rad: state.q_rad,
+            world_from_wrist,
+            wrist_rotation_6d: [
+                m[(0, 0)],
+                m[(1, 0)],
+                m[(2, 0)],
+                m[(0, 1)],
+                m[(1, 1)],
+                m[(2, 1)],
+            ],
+            wrist_height_m: state.wrist_height_m,
+            dome_target_world_m: *frame_targets,
+            dome_centre_world_m: pose.dome_centre_world_m,
+            loss: solution.loss,
+            iterations: solution.iterations,
+        });
+    }
+    frames
+}
