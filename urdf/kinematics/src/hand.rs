@@ -162,8 +162,9 @@ impl HandKinematics {
 
     /// Builds the model from a URDF holding the 16 joints of `pptac_devices::JOINTS`, a
     /// `palm` link, and per finger fixed links `<finger>_sensor`, `<finger>_dome` (with a
-    /// sphere collision of the dome's radius) and `<finger>_camera` below its last joint. `wrist_link`
-    /// is the frame [`HandKinematics::forward`] takes the pose of (`palm` for the hand alone).
+    /// sphere collision of the dome's radius) and `<finger>_camera` below its last joint.
+    /// `wrist_link` is the frame whose pose [`HandKinematics::forward`] takes (`palm` for the
+    /// hand alone, [`crate::WRIST_LINK`] for the hand on the arm).
     pub fn from_urdf(robot: &Robot, wrist_link: &str) -> Result<Self, KinematicsError> {
         let tree = UrdfTree::new(robot);
         tree.link(wrist_link)?;
