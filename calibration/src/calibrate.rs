@@ -14,7 +14,7 @@ use crate::file::{
     SensorCalibration,
 };
 use crate::imprints::{
-    CaptureDetections, CaptureError, CaptureWarning, DomeImageRegion, ImprintDetector,
+    CaptureDetections, CaptureError, CaptureWarning, DomeImageRegion, HoleId, ImprintDetector,
     ImprintDetectorConfig, JigHoles, check_against_pose,
 };
 use crate::io::{
@@ -54,7 +54,7 @@ pub struct CalibrationInputs<'a> {
 }
 
 /// Options of [`calibrate`].
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct CalibrateOptions {
     /// Imprint detector settings.
     pub detector: ImprintDetectorConfig,
@@ -67,6 +67,10 @@ pub struct CalibrateOptions {
     pub wrong_hole_gap_px: f64,
     /// Contact threshold for the ball press and the stored table, grey levels.
     pub contact_threshold: f32,
+    /// Holes left out of the PnP fit (still detected and reported with residuals). Empty by
+    /// default, the paper's method; see docs/calibration.md for why leaving out the outermost
+    /// ring can be worth it.
+    pub excluded_holes: Vec<HoleId>,
 }
 
 impl Default for CalibrateOptions {
@@ -77,6 +81,7 @@ impl Default for CalibrateOptions {
             force_n_per_mm: DEFAULT_FORCE_N_PER_MM,
             wrong_hole_gap_px: 8.0,
             contact_threshold: crate::depth_table::DEFAULT_CONTACT_THRESHOLD,
+            excluded_holes: Vec::new(),
         }
     }
 }
@@ -92,7 +97,7 @@ pub struct CalibrationReport {
     pub warnings: Vec<CaptureWarning>,
     /// Per-point PnP residuals.
     pub residuals: Vec<PointResidual>,
-    /// RMS reprojection error, px.
+    /// RMS reprojection error of the points used in the fit, px.
     pub rmse_px: f64,
     /// Rodrigues vector of camera_from_sensor, rad.
     pub rvec: [f64; 3],
@@ -190,8 +195,16 @@ pub fn calibrate(
             labels.push((capture.file.clone(), imprint.hole));
         }
     }
-    let solution = solve_pnp(&intrinsics, &object, &image)?;
+    let used: Vec<bool> = labels
+        .iter()
+        .map(|(_, hole)| !options.excluded_holes.contains(hole))
+        .collect();
+    let fit_object: Vec<Point3<f64>> = keep_used(&object, &used);
+    let fit_image: Vec<Point2<f64>> = keep_used(&image, &used);
+    let solution = solve_pnp(&intrinsics, &fit_object, &fit_image)?;
     let camera_from_sensor = solution.camera_from_sensor();
+    // Index in the fit of each used point, for its outlier flag.
+    let mut fit_index = 0;
     for capture in &detections {
         warnings.extend(check_against_pose(
             capture,
@@ -204,17 +217,26 @@ pub fn calibrate(
     let residuals: Vec<PointResidual> = labels
         .iter()
         .zip(&image)
-        .zip(&solution.residuals_px)
-        .enumerate()
-        .map(|(k, (((file, hole), at), r))| PointResidual {
-            file: file.clone(),
-            hole: *hole,
-            u: at.x,
-            v: at.y,
-            residual_u_px: r.x,
-            residual_v_px: r.y,
-            error_px: r.norm(),
-            outlier: solution.outliers.contains(&k),
+        .zip(&object)
+        .zip(&used)
+        .map(|((((file, hole), at), point), used_in_fit)| {
+            let r = intrinsics
+                .project(&(camera_from_sensor * point))
+                .map(|p| p - at)
+                .unwrap_or_else(|| Vector3::repeat(f64::NAN).xy());
+            let outlier = *used_in_fit && solution.outliers.contains(&fit_index);
+            fit_index += usize::from(*used_in_fit);
+            PointResidual {
+                file: file.clone(),
+                hole: *hole,
+                u: at.x,
+                v: at.y,
+                residual_u_px: r.x,
+                residual_v_px: r.y,
+                error_px: r.norm(),
+                outlier,
+                used_in_fit: *used_in_fit,
+            }
         })
         .collect();
     let dome_region = *detector.region();
@@ -275,6 +297,15 @@ pub fn calibrate(
         rms_px: solution.rms_px,
     };
     Ok((report, calibration))
+}
+
+fn keep_used<T: Copy>(items: &[T], used: &[bool]) -> Vec<T> {
+    items
+        .iter()
+        .zip(used)
+        .filter(|(_, u)| **u)
+        .map(|(p, _)| *p)
+        .collect()
 }
 
 /// The files of a calibration folder laid out like the R-Tac dataset.

@@ -124,6 +124,8 @@ pub struct PointResidual {
     pub error_px: f64,
     /// More than 3x the median error (kept in the fit).
     pub outlier: bool,
+    /// False for holes left out of the fit by the options.
+    pub used_in_fit: bool,
 }
 
 /// Everything needed to reconstruct with one sensor.

@@ -148,6 +148,29 @@ fn extrinsics_agree_with_opencv() {
     assert!(report.rmse_px < 10.0, "{}", report.rmse_px);
     assert_eq!(calibration.extrinsics.rvec, report.rvec);
 
+    // The alternative documented in docs/calibration.md: the outermost ring left out.
+    let options = CalibrateOptions {
+        excluded_holes: (22..=29).collect(),
+        ..CalibrateOptions::default()
+    };
+    let (inner, _) = calibrate(&inputs, &options).unwrap();
+    let excluded: Vec<f64> = inner
+        .residuals
+        .iter()
+        .filter(|r| !r.used_in_fit)
+        .map(|r| r.error_px)
+        .collect();
+    let outer_rms = (excluded.iter().map(|e| e * e).sum::<f64>() / excluded.len() as f64).sqrt();
+    eprintln!(
+        "without ring 4: RMS {:.3} px on rings 0-3; ring 4 under that pose {outer_rms:.2} px; \
+         pose moves {:.2} deg, {:.2} mm",
+        inner.rmse_px,
+        rotation_difference_rad(&rvec, &Vector3::from(inner.rvec)).to_degrees(),
+        (tvec - Vector3::from(inner.tvec)).norm()
+    );
+    assert_eq!(excluded.len(), 30);
+    assert!(inner.rmse_px < report.rmse_px);
+
     let (object, image) = correspondences(&report.detections, &folder.holes);
     let Some((cv_rvec, cv_tvec, cv_rms)) = opencv_solve_pnp(&object, &image, &folder) else {
         return;
