@@ -69,13 +69,21 @@ def main() -> int:
 
     # Variant A: holes scaled radially (jig / dome radius mismatch), best scale.
     best = None
-    for scale in np.linspace(0.9, 1.1, 81):
+    for scale in np.linspace(0.8, 1.4, 121):
         o = obj.copy()
         o[:, :2] *= scale
         r = rms(solve(o)[2])
         if best is None or r < best[1]:
             best = (scale, r)
     print(f"A. hole xy scaled by {best[0]:.4f}: RMS {best[1]:.3f} px")
+    best = None
+    for scale in np.linspace(0.6, 1.2, 121):
+        o = obj.copy()
+        o[:, 2] *= scale
+        r = rms(solve(o)[2])
+        if best is None or r < best[1]:
+            best = (scale, r)
+    print(f"A'. hole z scaled by {best[0]:.4f}: RMS {best[1]:.3f} px")
     # Variant B: holes moved along the dome normal (sphere centre z = 6), best offset.
     best = None
     centre3 = np.array([0, 0, 6.0])
@@ -95,6 +103,23 @@ def main() -> int:
     err2, k3, d3, _, _ = cv2.calibrateCamera([obj.astype(np.float32)], [img.astype(np.float32)],
                                              (640, 480), K.copy(), dist.copy(), flags=flags2)
     print(f"D. K and distortion refitted with the pose: RMS {err2:.3f} px (29 holes only: overfits)")
+    # Variant F: the outermost ring left out of the fit.
+    inner = rings <= 3
+    ok, rv4, tv4 = cv2.solvePnP(obj[inner], img[inner], K, dist, flags=cv2.SOLVEPNP_ITERATIVE)
+    pr, _ = cv2.projectPoints(obj, rv4, tv4, K, dist)
+    res4 = pr.reshape(-1, 2) - img
+    print(f"F. ring 4 left out: RMS {rms(res4[inner]):.3f} px on rings 0-3, ring 4 then {rms(res4[~inner]):.2f} px")
+    # Variant G: distortion (k1 only / all 5) refitted on rings 0-3, predicting ring 4.
+    base = cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_FOCAL_LENGTH | cv2.CALIB_FIX_PRINCIPAL_POINT
+    for name, fl in [("k1", base | cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST),
+                     ("all 5", base)]:
+        err, kk, dd, rvs, tvs = cv2.calibrateCamera([obj[inner].astype(np.float32)], [img[inner].astype(np.float32)],
+                                                    (640, 480), K.copy(), dist.copy(), flags=fl)
+        pr, _ = cv2.projectPoints(obj, rvs[0], tvs[0], kk, dd)
+        print(f"G. {name} refitted on rings 0-3: RMS {err:.2f} px there, ring 4 predicted {rms(pr.reshape(-1, 2)[~inner] - img[~inner]):.2f} px")
+    areas = np.array([m["area_px"] for c in report["detections"] for m in c["imprints"]])
+    print(f"imprint area: ring 4 mean {areas[~inner].mean():.0f} px, rings 0-3 {areas[inner].mean():.0f} px; "
+          f"corr(area, radial residual) on ring 4 {np.corrcoef(areas[~inner], radial[~inner])[0, 1]:+.2f}")
     # Variant E: rotation of the jig about the dome axis per capture is not identifiable here,
     # but a free pose per capture shows the jig's seating error.
     per = []
