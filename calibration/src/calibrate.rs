@@ -7,7 +7,9 @@ use nalgebra::{Point2, Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::camera::{CameraIntrinsics, IntrinsicsError};
-use crate::depth_table::{BallPressFit, DepthTable, DepthTableError, fit_from_ball_press};
+use crate::depth_table::{
+    BallPressFit, DepthMeasure, DepthTable, DepthTableError, fit_from_ball_press,
+};
 use crate::dome::{DomeGeometry, MeshError};
 use crate::file::{
     CALIBRATION_FORMAT_VERSION, DEFAULT_FORCE_N_PER_MM, Extrinsics, PointResidual,
@@ -71,6 +73,8 @@ pub struct CalibrateOptions {
     /// default, the paper's method; see docs/calibration.md for why leaving out the outermost
     /// ring can be worth it.
     pub excluded_holes: Vec<HoleId>,
+    /// What the fitted depth table measures (along the ray, the paper's M, by default).
+    pub depth_measure: DepthMeasure,
 }
 
 impl Default for CalibrateOptions {
@@ -82,6 +86,7 @@ impl Default for CalibrateOptions {
             wrong_hole_gap_px: 8.0,
             contact_threshold: crate::depth_table::DEFAULT_CONTACT_THRESHOLD,
             excluded_holes: Vec::new(),
+            depth_measure: DepthMeasure::AlongRay,
         }
     }
 }
@@ -260,12 +265,14 @@ pub fn calibrate(
                 press.image,
                 press.radius_mm,
                 options.contact_threshold,
+                options.depth_measure,
             )?;
             (table, Some(fit))
         }
         None => {
             let mut table = DepthTable::default_rtac();
             table.contact_threshold = options.contact_threshold;
+            table.measure = options.depth_measure;
             table.source = format!("default ({})", table.source);
             (table, None)
         }

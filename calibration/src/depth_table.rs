@@ -22,6 +22,21 @@ pub enum DepthTableError {
     BallPress(String),
 }
 
+/// What a depth table's millimetres measure.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DepthMeasure {
+    /// The paper's M: decrease of the camera-frame z of the surface point along the pixel's
+    /// ray (the ray scaled to z = 1).
+    #[default]
+    AlongRay,
+    /// Indentation of the undeformed surface point along its inward normal (for a ball: its
+    /// radius minus the point's distance from the ball centre); the reconstruction moves each
+    /// point along its normal. Suits optics (and simulators) whose intensity change is a
+    /// function of an indentation field on the dome.
+    AlongNormal,
+}
+
 /// Monotone map from I_delta to indentation depth.
 ///
 /// Entry k holds the depth (mm) at I_delta = k * `delta_step` grey levels; values in between
@@ -38,6 +53,9 @@ pub struct DepthTable {
     pub contact_threshold: f32,
     /// Where the table came from (`"ball press, r = 3.00 mm"`, `"default"`).
     pub source: String,
+    /// What the depths measure (absent in a file: along the ray).
+    #[serde(default)]
+    pub measure: DepthMeasure,
 }
 
 /// Default mm per grey level: the real sensor-1 jig pins (tips 0.6 mm into the dome) give
@@ -60,6 +78,7 @@ impl DepthTable {
             depth_mm: (0..=255).map(|k| k as f32 * mm_per_level).collect(),
             contact_threshold,
             source: format!("linear {mm_per_level} mm per grey level"),
+            measure: DepthMeasure::AlongRay,
         }
     }
 
@@ -116,6 +135,7 @@ impl DepthTable {
         samples: &[(f32, f32)],
         contact_threshold: f32,
         source: String,
+        measure: DepthMeasure,
     ) -> Result<Self, DepthTableError> {
         const BINS: usize = 256;
         let mut bins: Vec<Vec<f32>> = vec![Vec::new(); BINS];
@@ -154,6 +174,7 @@ impl DepthTable {
             depth_mm,
             contact_threshold,
             source,
+            measure,
         };
         table.validate()?;
         Ok(table)
@@ -233,6 +254,7 @@ pub fn fit_from_ball_press(
     press: &GrayImage,
     ball_radius_mm: f64,
     contact_threshold: f32,
+    measure: DepthMeasure,
 ) -> Result<(DepthTable, BallPressFit), DepthTableError> {
     let width = projection.width() as usize;
     let height = projection.height() as usize;
@@ -363,6 +385,14 @@ pub fn fit_from_ball_press(
             let truth = ray_sphere_depth(projection.ray_camera[i], &centre_camera, ball_radius_mm)
                 .map(|z| (depth_reference - z).max(0.0))
                 .unwrap_or(0.0);
+            let truth = match measure {
+                DepthMeasure::AlongRay => truth,
+                DepthMeasure::AlongNormal => {
+                    projection.surface_point_sensor_mm(i).map_or(0.0, |p| {
+                        (ball_radius_mm - (p.cast::<f64>() - ball_centre).norm()).max(0.0)
+                    })
+                }
+            };
             samples.push((smooth[i], truth as f32));
         }
     }
@@ -370,6 +400,7 @@ pub fn fit_from_ball_press(
         &samples,
         contact_threshold,
         format!("ball press, r = {ball_radius_mm:.2} mm"),
+        measure,
     )?;
     Ok((
         table,
@@ -435,6 +466,22 @@ pub fn ball_indentation_mm(
         .collect()
 }
 
+/// Ball-press ground truth along the normal: per pixel, the ball radius minus the distance of
+/// the undeformed surface point from the ball centre (0 outside the ball), mm.
+pub fn ball_normal_indentation_mm(
+    projection: &SurfaceProjection,
+    centre_sensor_mm: &Point3<f64>,
+    radius_mm: f64,
+) -> Vec<f32> {
+    (0..projection.depth_mm.len())
+        .map(|i| {
+            projection.surface_point_sensor_mm(i).map_or(0.0, |p| {
+                (radius_mm - (p.cast::<f64>() - centre_sensor_mm).norm()).max(0.0) as f32
+            })
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -458,7 +505,7 @@ mod tests {
             };
             samples.push((delta, 0.01 * delta + wobble));
         }
-        let table = DepthTable::fit(&samples, 5.0, "test".into()).unwrap();
+        let table = DepthTable::fit(&samples, 5.0, "test".into(), DepthMeasure::AlongRay).unwrap();
         table.validate().unwrap();
         assert_eq!(table.depth_mm[0], 0.0);
         assert!(
@@ -470,7 +517,7 @@ mod tests {
         assert_eq!(table.depth_for_delta(3.0), 0.0);
         // Extrapolates past the last bin.
         assert!(table.depth_for_delta(150.0) > table.depth_for_delta(99.0));
-        assert!(DepthTable::fit(&[(1.0, 0.2)], 5.0, "x".into()).is_err());
+        assert!(DepthTable::fit(&[(1.0, 0.2)], 5.0, "x".into(), DepthMeasure::AlongRay).is_err());
     }
 
     #[test]
@@ -499,8 +546,16 @@ mod tests {
             image::Luma([(200.0 - 100.0 * d).round().clamp(0.0, 255.0) as u8])
         });
         let usable = projection.mask.clone();
-        let (table, fit) =
-            fit_from_ball_press(&projection, &usable, &reference, &press, radius, 6.0).unwrap();
+        let (table, fit) = fit_from_ball_press(
+            &projection,
+            &usable,
+            &reference,
+            &press,
+            radius,
+            6.0,
+            DepthMeasure::AlongRay,
+        )
+        .unwrap();
         assert!((fit.indentation_mm - press_depth).abs() < 0.05, "{fit:?}");
         for delta in [10.0, 20.0, 30.0, 40.0] {
             let depth = table.depth_for_delta(delta);

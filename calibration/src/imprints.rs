@@ -25,6 +25,31 @@ impl JigHoles {
     pub fn get(&self, hole: HoleId) -> Option<&Point3<f64>> {
         self.holes.get(&hole)
     }
+
+    /// The holes moved radially from the dome's centre onto its undeformed surface.
+    ///
+    /// Real hole coordinates are the pin tips (0.6 mm inside the R-Tac surface), which the
+    /// camera sees where they are. A renderer that draws an imprint at the *undeformed*
+    /// surface point (as a simulator shading an indentation field does) shows it on the
+    /// surface instead; calibrating such images against the tip coordinates shifts the camera
+    /// by ~0.5 mm along its axis with almost no reprojection error (hole depth along the
+    /// normal and camera z are nearly degenerate). Use these positions for rendered jigs.
+    pub fn on_dome_surface(&self, dome: &crate::dome::AnalyticDome) -> JigHoles {
+        let centre = Point3::new(0.0, 0.0, dome.centre_z_mm);
+        let holes = self
+            .holes
+            .iter()
+            .map(|(id, p)| {
+                let d = p - centre;
+                // Scale so that the point lands on the ellipsoid along the ray from its centre.
+                let f = ((d.x * d.x + d.y * d.y) / dome.radial_semi_axis_mm.powi(2)
+                    + d.z * d.z / dome.axial_semi_axis_mm.powi(2))
+                .sqrt();
+                (*id, if f > 0.0 { centre + d / f } else { *p })
+            })
+            .collect();
+        JigHoles { holes }
+    }
 }
 
 /// Where the dome appears in the image: the bright disc of the reference frame.

@@ -26,7 +26,7 @@ pub use calibrate::{
     CalibrationReport, calibrate,
 };
 pub use camera::{CameraIntrinsics, Distortion, IntrinsicsError};
-pub use depth_table::{BallPressFit, DepthTable, DepthTableError};
+pub use depth_table::{BallPressFit, DepthMeasure, DepthTable, DepthTableError};
 pub use dome::{AnalyticDome, DomeGeometry, DomeSurface, MeshError, TriangleMesh};
 pub use file::{CalibrationFileError, Extrinsics, PointResidual, SensorCalibration};
 pub use imprints::{

@@ -3,7 +3,7 @@
 //!
 //! Everything that depends only on the calibration is precomputed per pixel (the paper's
 //! A^-1 (D K^-1 [u v 1]^T - b) becomes a surface point S and a sensor-frame ray w, so that a
-//! deformed point is S - M(I_delta) w). The output buffers are owned by the caller and updated
+//! deformed point is S - M(I_delta) w; with an along-normal table w is the outward normal). The output buffers are owned by the caller and updated
 //! sparsely: a frame rewrites only the pixels in contact now or in the previous frame.
 
 use image::GrayImage;
@@ -11,7 +11,7 @@ use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
 
 use crate::camera::CameraIntrinsics;
-use crate::depth_table::DepthTable;
+use crate::depth_table::{DepthMeasure, DepthTable};
 use crate::dome::DomeSurface;
 use crate::file::SensorCalibration;
 use crate::imprints::DomeImageRegion;
@@ -77,7 +77,8 @@ pub struct FrameSummary {
 /// [`Reconstructor::new_buffers`] and updated in place by [`Reconstructor::reconstruct_into`].
 #[derive(Debug, Clone)]
 pub struct ReconstructionBuffers {
-    /// Indentation depth along the pixel ray, mm; 0 without contact, NaN outside the mask.
+    /// Indentation depth, mm, in the depth table's measure (along the pixel's ray, the paper's
+    /// M, or along the surface normal); 0 without contact, NaN outside the mask.
     pub depth_mm: Vec<f32>,
     /// Deformed surface point, sensor frame, mm; NaN outside the mask.
     pub points_sensor_mm: Vec<[f32; 3]>,
@@ -107,7 +108,10 @@ pub struct Reconstructor {
     /// `usable` as 0/1 bytes (for the vectorised scan).
     usable_u8: Vec<u8>,
     surface_points: Vec<[f32; 3]>,
-    rays_sensor: Vec<[f32; 3]>,
+    /// Direction in which a pixel's surface point moves per mm of depth (sensor frame): the
+    /// z = 1 ray for an along-ray table, the unit outward normal for an along-normal one
+    /// (the point moves inward, S - depth * direction).
+    displacement_sensor: Vec<[f32; 3]>,
     reference_normals: Vec<[f32; 3]>,
     pixel_area_mm2: Vec<f32>,
     /// Depth for each sum of nine I_delta values (0 ..= 9 * 255), mm.
@@ -203,7 +207,7 @@ impl Reconstructor {
         let rotation_sensor_from_camera = projection.camera_from_sensor().rotation.inverse();
         let mut geometric_mask = vec![false; count];
         let mut surface_points = vec![NAN3; count];
-        let mut rays_sensor = vec![NAN3; count];
+        let mut displacement_sensor = vec![NAN3; count];
         let mut reference_normals = vec![NAN3; count];
         for i in 0..count {
             let (u, v) = (i % w, i / w);
@@ -226,7 +230,10 @@ impl Reconstructor {
             let ray = projection.ray_camera[i];
             let ray = nalgebra::Vector3::new(f64::from(ray[0]), f64::from(ray[1]), 1.0);
             let w_sensor = rotation_sensor_from_camera * ray;
-            rays_sensor[i] = [w_sensor.x as f32, w_sensor.y as f32, w_sensor.z as f32];
+            displacement_sensor[i] = match depth_table.measure {
+                DepthMeasure::AlongRay => [w_sensor.x as f32, w_sensor.y as f32, w_sensor.z as f32],
+                DepthMeasure::AlongNormal => [normal.x, normal.y, normal.z],
+            };
             reference_normals[i] = [normal.x, normal.y, normal.z];
         }
         if !geometric_mask.iter().any(|m| *m) {
@@ -252,7 +259,7 @@ impl Reconstructor {
             usable: Vec::new(),
             usable_u8: Vec::new(),
             surface_points,
-            rays_sensor,
+            displacement_sensor,
             reference_normals,
             pixel_area_mm2,
             depth_by_sum,
@@ -414,7 +421,7 @@ impl Reconstructor {
                 continue;
             }
             out.depth_mm[i] = depth;
-            let (s, r) = (self.surface_points[i], self.rays_sensor[i]);
+            let (s, r) = (self.surface_points[i], self.displacement_sensor[i]);
             out.points_sensor_mm[i] = [
                 s[0] - depth * r[0],
                 s[1] - depth * r[1],

@@ -105,6 +105,19 @@ impl SurfaceProjection {
         (*self.mask.get(pixel_index)?).then(|| self.normals_sensor[pixel_index])
     }
 
+    /// n . r for a pixel: the camera-frame outward normal dotted with the z = 1 ray. An
+    /// indentation d along the normal moves the seen point by d / (n . r) in camera z (for a
+    /// locally flat surface). None outside the mask.
+    pub fn ray_normal_factor(&self, pixel_index: usize) -> Option<f32> {
+        let normal = self.surface_normal_sensor(pixel_index)?;
+        let normal_camera = self.camera_from_sensor.rotation * normal.cast::<f64>();
+        let [x, y] = self.ray_camera[pixel_index];
+        Some(
+            (normal_camera.x * f64::from(x) + normal_camera.y * f64::from(y) + normal_camera.z)
+                as f32,
+        )
+    }
+
     /// Number of pixels that see the elastomer.
     pub fn mask_pixel_count(&self) -> usize {
         self.mask.iter().filter(|&&m| m).count()
@@ -134,6 +147,11 @@ mod tests {
         let centre = (cam.cy.round() as usize) * 640 + cam.cx.round() as usize;
         let apex_depth = projection.depth_mm[centre];
         assert!((apex_depth - 28.2).abs() < 0.05, "{apex_depth}");
+        // On the axis the ray meets the dome head-on; near the base obliquely (n . r > 1 as
+        // the ray is longer than its z).
+        assert!((projection.ray_normal_factor(centre).unwrap() - 1.0).abs() < 1e-3);
+        let rim = centre + 250;
+        assert!(projection.ray_normal_factor(rim).unwrap() > 1.05);
         for index in (0..640 * 480).step_by(997) {
             let Some(p) = projection.surface_point_sensor_mm(index) else {
                 assert!(projection.depth_mm[index].is_nan());
