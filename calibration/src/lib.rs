@@ -19,6 +19,7 @@ pub mod io;
 pub mod pnp;
 mod raster;
 pub mod reconstruct;
+pub mod refraction;
 pub mod surface;
 
 pub use calibrate::{

@@ -376,11 +376,84 @@ fn pose_from_homography(
     ))
 }
 
-/// Residuals (projected - observed, px) and their Jacobian with respect to a left
-/// perturbation [delta_rotation; delta_translation] of the pose. Points that cannot be
+/// How a sensor-frame point maps to a pixel under a pose: straight rays
+/// ([`StraightRays`]) or, for example, rays refracted by the elastomer
+/// ([`crate::refraction::RefractedRays`]).
+pub trait PointModel {
+    /// Pixel of `point_sensor_mm` under `camera_from_sensor`, None when it cannot be seen.
+    fn project(
+        &self,
+        camera_from_sensor: &Isometry3<f64>,
+        point_sensor_mm: &Point3<f64>,
+    ) -> Option<Point2<f64>>;
+
+    /// The pixel and its derivative with respect to a left perturbation
+    /// [rotation vector; translation] of the pose (px per rad, px per mm). The default
+    /// differentiates [`PointModel::project`] numerically (central differences).
+    fn project_with_pose_jacobian(
+        &self,
+        camera_from_sensor: &Isometry3<f64>,
+        point_sensor_mm: &Point3<f64>,
+    ) -> Option<(Point2<f64>, SMatrix<f64, 2, 6>)> {
+        let pixel = self.project(camera_from_sensor, point_sensor_mm)?;
+        let mut jacobian = SMatrix::<f64, 2, 6>::zeros();
+        let h = 1e-6;
+        for k in 0..6 {
+            let mut step = Vector6::zeros();
+            step[k] = h;
+            let plus = self.project(&perturbed(camera_from_sensor, &step), point_sensor_mm)?;
+            let minus = self.project(&perturbed(camera_from_sensor, &-step), point_sensor_mm)?;
+            jacobian.set_column(k, &((plus - minus) / (2.0 * h)));
+        }
+        Some((pixel, jacobian))
+    }
+}
+
+/// Left perturbation of a pose: exp([w]) * pose, then + t.
+fn perturbed(pose: &Isometry3<f64>, step: &Vector6<f64>) -> Isometry3<f64> {
+    let rotation = UnitQuaternion::from_scaled_axis(step.fixed_rows::<3>(0).into_owned());
+    Isometry3::from_parts(
+        Translation3::from(rotation * pose.translation.vector + step.fixed_rows::<3>(3)),
+        rotation * pose.rotation,
+    )
+}
+
+/// The pinhole camera with distortion and straight rays (the paper's model, OpenCV's).
+#[derive(Debug, Clone, Copy)]
+pub struct StraightRays<'a>(pub &'a CameraIntrinsics);
+
+impl PointModel for StraightRays<'_> {
+    fn project(
+        &self,
+        camera_from_sensor: &Isometry3<f64>,
+        point_sensor_mm: &Point3<f64>,
+    ) -> Option<Point2<f64>> {
+        self.0.project(&(camera_from_sensor * point_sensor_mm))
+    }
+
+    fn project_with_pose_jacobian(
+        &self,
+        camera_from_sensor: &Isometry3<f64>,
+        point_sensor_mm: &Point3<f64>,
+    ) -> Option<(Point2<f64>, SMatrix<f64, 2, 6>)> {
+        let in_camera = camera_from_sensor * point_sensor_mm;
+        let (pixel, d_pixel) = self.0.project_with_jacobian(&in_camera)?;
+        // d(exp(w) X_c + dt)/d(w, dt) = [-[X_c]x, I]
+        let c = in_camera.coords;
+        let skew = Matrix3::new(0.0, -c.z, c.y, c.z, 0.0, -c.x, -c.y, c.x, 0.0);
+        let mut block = SMatrix::<f64, 2, 6>::zeros();
+        block
+            .fixed_view_mut::<2, 3>(0, 0)
+            .copy_from(&(d_pixel * -skew));
+        block.fixed_view_mut::<2, 3>(0, 3).copy_from(&d_pixel);
+        Some((pixel, block))
+    }
+}
+
+/// Residuals (projected - observed, px) and their pose Jacobians. Points that cannot be
 /// projected get a large constant residual and zero Jacobian.
 fn residuals_and_jacobian(
-    intrinsics: &CameraIntrinsics,
+    model: &dyn PointModel,
     object: &[Point3<f64>],
     image: &[Point2<f64>],
     pose: &Isometry3<f64>,
@@ -389,22 +462,17 @@ fn residuals_and_jacobian(
     let mut residuals = Vec::with_capacity(object.len());
     let mut jacobians = jacobian;
     for (p, observed) in object.iter().zip(image) {
-        let in_camera = pose * p;
-        match intrinsics.project_with_jacobian(&in_camera) {
-            Some((pixel, d_pixel)) => {
-                residuals.push(pixel - observed);
-                if let Some(j) = jacobians.as_deref_mut() {
-                    // d(exp(w) X_c + dt)/d(w, dt) = [-[X_c]x, I]
-                    let c = in_camera.coords;
-                    let skew = Matrix3::new(0.0, -c.z, c.y, c.z, 0.0, -c.x, -c.y, c.x, 0.0);
-                    let mut block = SMatrix::<f64, 2, 6>::zeros();
-                    block
-                        .fixed_view_mut::<2, 3>(0, 0)
-                        .copy_from(&(d_pixel * -skew));
-                    block.fixed_view_mut::<2, 3>(0, 3).copy_from(&d_pixel);
+        let projected = match jacobians.as_deref_mut() {
+            Some(j) => model
+                .project_with_pose_jacobian(pose, p)
+                .map(|(pixel, block)| {
                     j.push(block);
-                }
-            }
+                    pixel
+                }),
+            None => model.project(pose, p),
+        };
+        match projected {
+            Some(pixel) => residuals.push(pixel - observed),
             None => {
                 residuals.push(Vector2::new(1e4, 1e4));
                 if let Some(j) = jacobians.as_deref_mut() {
@@ -420,9 +488,26 @@ fn cost(residuals: &[Vector2<f64>]) -> f64 {
     residuals.iter().map(|r| r.norm_squared()).sum()
 }
 
-/// Levenberg-Marquardt on the pixel reprojection error from a starting pose.
+/// Levenberg-Marquardt on the pixel reprojection error from a starting pose (straight rays).
 pub fn refine_pose(
     intrinsics: &CameraIntrinsics,
+    object_points_mm: &[Point3<f64>],
+    image_points_px: &[Point2<f64>],
+    start: Isometry3<f64>,
+    options: PnpOptions,
+) -> PnpSolution {
+    refine_pose_with_model(
+        &StraightRays(intrinsics),
+        object_points_mm,
+        image_points_px,
+        start,
+        options,
+    )
+}
+
+/// Levenberg-Marquardt on the pixel reprojection error of any [`PointModel`].
+pub fn refine_pose_with_model(
+    model: &dyn PointModel,
     object_points_mm: &[Point3<f64>],
     image_points_px: &[Point2<f64>],
     start: Isometry3<f64>,
@@ -431,7 +516,7 @@ pub fn refine_pose(
     let mut pose = start;
     let mut jac = Vec::with_capacity(object_points_mm.len());
     let mut residuals = residuals_and_jacobian(
-        intrinsics,
+        model,
         object_points_mm,
         image_points_px,
         &pose,
@@ -458,18 +543,9 @@ pub fn refine_pose(
                 lambda *= 10.0;
                 continue;
             };
-            let rotation = UnitQuaternion::from_scaled_axis(step.fixed_rows::<3>(0).into_owned());
-            let candidate = Isometry3::from_parts(
-                Translation3::from(rotation * pose.translation.vector + step.fixed_rows::<3>(3)),
-                rotation * pose.rotation,
-            );
-            let candidate_residuals = residuals_and_jacobian(
-                intrinsics,
-                object_points_mm,
-                image_points_px,
-                &candidate,
-                None,
-            );
+            let candidate = perturbed(&pose, &step);
+            let candidate_residuals =
+                residuals_and_jacobian(model, object_points_mm, image_points_px, &candidate, None);
             let candidate_cost = cost(&candidate_residuals);
             if candidate_cost <= current {
                 let relative = (current - candidate_cost) / current.max(1e-300);
@@ -484,7 +560,7 @@ pub fn refine_pose(
         }
         jac.clear();
         residuals = residuals_and_jacobian(
-            intrinsics,
+            model,
             object_points_mm,
             image_points_px,
             &pose,

@@ -11,6 +11,7 @@ use std::time::Instant;
 
 use nalgebra::{Point2, Point3, Vector3};
 use pptac_calibration::calibrate::{correspondences, rotation_difference_rad};
+use pptac_calibration::refraction::{FlatInterface, fit_refractive_index, solve_pnp_refracted};
 use pptac_calibration::{
     CalibrateOptions, CalibrationFolder, DomeSurface, ImprintDetector, ImprintDetectorConfig,
     Reconstructor, SurfaceProjection, TriangleMesh, calibrate,
@@ -172,6 +173,33 @@ fn extrinsics_agree_with_opencv() {
     assert!(inner.rmse_px < report.rmse_px);
 
     let (object, image) = correspondences(&report.detections, &folder.holes);
+    // The better model of docs/calibration.md: refraction at the elastomer's flat base.
+    let straight = calibration.camera_from_sensor();
+    let silicone = solve_pnp_refracted(
+        &folder.intrinsics,
+        FlatInterface {
+            plane_z_mm: 6.0,
+            refractive_index: 1.41,
+        },
+        &object,
+        &image,
+        straight,
+    );
+    let (index, fitted) = fit_refractive_index(
+        &folder.intrinsics,
+        6.0,
+        (1.0, 2.0),
+        &object,
+        &image,
+        straight,
+    );
+    eprintln!(
+        "refraction at z = 6 mm: n = 1.41 -> RMS {:.3} px; fitted n = {index:.3} -> RMS {:.3} px \
+         (tvec {:?} mm)",
+        silicone.rms_px, fitted.rms_px, fitted.tvec
+    );
+    assert!(silicone.rms_px < 0.65 * report.rmse_px);
+    assert!(fitted.rms_px <= silicone.rms_px);
     let Some((cv_rvec, cv_tvec, cv_rms)) = opencv_solve_pnp(&object, &image, &folder) else {
         return;
     };
