@@ -802,6 +802,25 @@ mod tests {
             .intersect_ray_sensor(&Point3::new(0.2, 0.7, 0.0), &Vector3::z())
             .unwrap();
         assert!((t - 1.0).abs() < 1e-12);
+        // Rebuilt from a calibration file's description, with the filter applied.
+        let geometry = DomeGeometry::MeshObj {
+            path: good.display().to_string(),
+            base_z_mm: 0.5,
+            max_radius_mm: 5.0,
+        };
+        assert!(
+            matches!(geometry.build().unwrap(), DomeSurface::Mesh(m) if m.triangles().len() == 2)
+        );
+        let filtered_out = DomeGeometry::MeshObj {
+            path: good.display().to_string(),
+            base_z_mm: 2.0,
+            max_radius_mm: 5.0,
+        };
+        let err = filtered_out.build().unwrap_err().to_string();
+        assert!(
+            err.contains("no triangles") && err.contains("z >= 2"),
+            "{err}"
+        );
         let bad = dir.join("bad.obj");
         std::fs::write(&bad, "v 0 0 0\nv 1 0 0\nf 1 2 3\n").unwrap();
         let err = TriangleMesh::load_obj(&bad).unwrap_err().to_string();
