@@ -77,12 +77,11 @@ impl Default for LoopConfig {
 }
 
 /// Which driver runs the hand.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(tag = "backend", rename_all = "snake_case", deny_unknown_fields)]
 pub enum HandConfig {
-    /// The simulated hand.
-    #[default]
-    Sim,
+    /// The simulated hand. (A struct variant, so that unknown keys beside it are rejected.)
+    Sim {},
     /// Dynamixel motors on a serial port (U2D2).
     Dynamixel {
         /// Serial port, e.g. `/dev/ttyUSB0` or `/dev/serial/by-id/...`.
@@ -93,22 +92,33 @@ pub enum HandConfig {
     },
 }
 
+impl Default for HandConfig {
+    fn default() -> Self {
+        HandConfig::Sim {}
+    }
+}
+
 fn default_dynamixel_baud() -> u32 {
     4_000_000
 }
 
 /// Which driver runs the arm.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(tag = "backend", rename_all = "snake_case", deny_unknown_fields)]
 pub enum ArmConfig {
     /// The simulated arm.
-    #[default]
-    Sim,
+    Sim {},
     /// A Franka Research 3 over FCI.
     Franka {
         /// The robot's address.
         address: String,
     },
+}
+
+impl Default for ArmConfig {
+    fn default() -> Self {
+        ArmConfig::Sim {}
+    }
 }
 
 /// The four cameras, one table each.
@@ -133,17 +143,22 @@ impl CamerasConfig {
 }
 
 /// Which driver runs one camera.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(tag = "backend", rename_all = "snake_case", deny_unknown_fields)]
 pub enum CameraConfig {
     /// The simulated R-Tac camera.
-    #[default]
-    Sim,
+    Sim {},
     /// A V4L2 camera.
     V4l2 {
         /// Device path (`/dev/video0`) or the camera's name or serial.
         device: String,
     },
+}
+
+impl Default for CameraConfig {
+    fn default() -> Self {
+        CameraConfig::Sim {}
+    }
 }
 
 /// The simulated world.
@@ -271,13 +286,13 @@ impl LabConfig {
 
     /// Whether every device runs on its simulated twin.
     pub fn all_simulated(&self) -> bool {
-        self.hand == HandConfig::Sim
-            && self.arm == ArmConfig::Sim
+        self.hand == HandConfig::Sim {}
+            && self.arm == ArmConfig::Sim {}
             && self
                 .cameras
                 .in_sensor_order()
                 .iter()
-                .all(|camera| **camera == CameraConfig::Sim)
+                .all(|camera| **camera == CameraConfig::Sim {})
     }
 }
 
@@ -322,7 +337,7 @@ mod tests {
                 device: "/dev/video2".into()
             }
         );
-        assert_eq!(config.cameras.thumb, CameraConfig::Sim);
+        assert_eq!(config.cameras.thumb, CameraConfig::Sim {});
         assert!(!config.all_simulated());
     }
 
@@ -333,6 +348,14 @@ mod tests {
             .to_string();
         assert!(error.contains("rat_hz"), "{error}");
         assert!(error.contains("line 3"), "{error}");
+    }
+
+    #[test]
+    fn keys_of_another_backend_are_rejected() {
+        let error = LabConfig::parse("[hand]\nbackend = \"sim\"\nbaud = 57600\n", "lab.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("baud") && error.contains("line"), "{error}");
     }
 
     #[test]

@@ -391,7 +391,7 @@ impl ControlLoop {
             }
             self.tick_once();
             self.tick += 1;
-            if self.tick % TIMING_EVERY == 0 {
+            if self.tick.is_multiple_of(TIMING_EVERY) {
                 self.timing.summarise(self.rate_hz, self.tick);
             }
             // A watch send never waits for readers; it fails only when all have gone.

@@ -27,13 +27,13 @@ pub fn build(config: &LabConfig) -> anyhow::Result<Lab> {
     } else {
         LabClock::wall()
     });
-    let needs_sim = config.hand == HandConfig::Sim
-        || config.arm == ArmConfig::Sim
+    let needs_sim = config.hand == HandConfig::Sim {}
+        || config.arm == ArmConfig::Sim {}
         || config
             .cameras
             .in_sensor_order()
             .iter()
-            .any(|camera| **camera == CameraConfig::Sim);
+            .any(|camera| **camera == CameraConfig::Sim {});
     let sim = needs_sim.then(|| {
         let sim_config = SimLabConfig {
             terrain: config.sim.terrain.clone(),
@@ -54,13 +54,13 @@ pub fn build(config: &LabConfig) -> anyhow::Result<Lab> {
     };
 
     let (hand, initial_goal_rad): (Box<dyn HandBus>, _) = match &config.hand {
-        HandConfig::Sim => (Box::new(sim_lab()?.hand()), Some(READY_POSE_RAD)),
+        HandConfig::Sim {} => (Box::new(sim_lab()?.hand()), Some(READY_POSE_RAD)),
         HandConfig::Dynamixel { port, .. } => {
             bail!("hand: the dynamixel backend ({port}) is not part of this build yet")
         }
     };
     let arm: Box<dyn Arm> = match &config.arm {
-        ArmConfig::Sim => Box::new(sim_lab()?.arm()),
+        ArmConfig::Sim {} => Box::new(sim_lab()?.arm()),
         ArmConfig::Franka { address } => {
             bail!("arm: the franka backend ({address}) is not part of this build yet")
         }
@@ -71,7 +71,7 @@ pub fn build(config: &LabConfig) -> anyhow::Result<Lab> {
         .zip(config.cameras.in_sensor_order())
     {
         match camera {
-            CameraConfig::Sim => cameras.push(Box::new(sim_lab()?.camera(finger))),
+            CameraConfig::Sim {} => cameras.push(Box::new(sim_lab()?.camera(finger))),
             CameraConfig::V4l2 { device } => {
                 bail!("camera {finger}: the v4l2 backend ({device}) is not part of this build yet")
             }

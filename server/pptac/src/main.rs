@@ -48,7 +48,7 @@ struct ServeArgs {
     static_dir: Option<PathBuf>,
 }
 
-fn main() -> anyhow::Result<()> {
+fn main() -> std::process::ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
@@ -57,7 +57,7 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
-    match cli.command {
+    let result = match cli.command {
         Command::Serve(args) => serve::run(serve::ServeOptions {
             config: args.config,
             data: args.data,
@@ -66,5 +66,13 @@ fn main() -> anyhow::Result<()> {
             static_dir: args.static_dir,
         }),
         Command::Bench { what } => bench::run(what),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(error) => {
+            // One readable message with its causes; backtraces are for bugs, not bad input.
+            eprintln!("error: {error:#}");
+            std::process::ExitCode::FAILURE
+        }
     }
 }

@@ -227,15 +227,9 @@ impl SensorOptics {
         out: &mut [u8],
     ) {
         let table = &self.noise.0;
-        let start = (noise_seed as usize).wrapping_mul(0x9E37_79B9) % NOISE_TABLE_LEN;
-        for (index, (value, (&level, &sigma))) in out
-            .iter_mut()
-            .zip(self.reference.iter().zip(self.noise_sigma.iter()))
-            .enumerate()
-        {
-            let noise = table[(start + index) % NOISE_TABLE_LEN] * sigma;
-            *value = (f32::from(level) + noise).round().clamp(0.0, 255.0) as u8;
-        }
+        let mixed = (noise_seed as usize).wrapping_mul(0x9E37_79B9);
+        out.copy_from_slice(&self.idle_frames[mixed % IDLE_FRAME_COUNT]);
+        let start = mixed % NOISE_TABLE_LEN;
         let Some(indentation_mm) = indentation_mm else {
             return;
         };

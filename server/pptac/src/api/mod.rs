@@ -82,9 +82,24 @@ impl AppState {
         description = "Control and observe the PP-Tac tactile hand lab. \
         Endpoints that move hardware need `Authorization: Bearer <token>` (printed at start)."
     ),
-    components(schemas(ErrorBody))
+    components(schemas(ErrorBody)),
+    modifiers(&BearerScheme)
 )]
 struct ApiDoc;
+
+/// Declares the `bearer` security scheme the protected endpoints name.
+struct BearerScheme;
+
+impl utoipa::Modify for BearerScheme {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        use utoipa::openapi::security::{Http, HttpAuthScheme, SecurityScheme};
+        let components = openapi.components.get_or_insert_with(Default::default);
+        components.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(Http::new(HttpAuthScheme::Bearer)),
+        );
+    }
+}
 
 /// The API's routes and their OpenAPI description, generated from the same handlers.
 pub fn router(state: AppState, static_dir: Option<PathBuf>) -> (Router, utoipa::openapi::OpenApi) {

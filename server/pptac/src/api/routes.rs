@@ -9,7 +9,7 @@ use axum::response::{IntoResponse, Response};
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use pptac_devices::{Finger, JOINT_COUNT, JOINTS, clamp_to_limits};
 use serde::{Deserialize, Serialize};
-use utoipa::{IntoParams, ToSchema};
+use utoipa::ToSchema;
 
 use super::AppState;
 use super::error::{ApiError, ApiJson, ApiResult, ErrorBody};
@@ -140,7 +140,7 @@ pub async fn put_config(
 }
 
 /// Query of `GET /api/events`.
-#[derive(Debug, Deserialize, IntoParams)]
+#[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EventsQuery {
     /// Only events after this lab time, seconds.
@@ -148,9 +148,7 @@ pub struct EventsQuery {
 }
 
 /// Recent lab events (e-stops, devices lost and restored, config changes), oldest first.
-#[utoipa::path(get, path = "/api/events", tag = "lab", params(EventsQuery), responses((status = 200, body = Vec<LabEvent>)))]
-// utoipa re-emits the extractor types qualified, which trips the lint on its own code.
-#[allow(unused_qualifications)]
+#[utoipa::path(get, path = "/api/events", tag = "lab", params(("since_s" = Option<f64>, Query, description = "only events after this lab time, seconds")), responses((status = 200, body = Vec<LabEvent>)))]
 pub async fn events(
     State(state): State<AppState>,
     Query(query): Query<EventsQuery>,

@@ -1,0 +1,51 @@
+#!/usr/bin/env bash
+# Installs what the console and its tests need on Debian 12, once; later runs find it cached.
+#   scripts/setup.sh          system packages + the Python test venv
+#   scripts/setup.sh --run    only what running the console needs
+# Caches live outside the clone: $PPTAC_CACHE (default ~/.cache/pptac).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+cache="${PPTAC_CACHE:-$HOME/.cache/pptac}"
+mkdir -p "$cache"
+mode="${1:-}"
+
+if ! command -v cargo >/dev/null 2>&1; then
+  echo "Rust is missing: install rustup and Rust >= 1.95 (rust-lang's rustup installer), then rerun." >&2
+  exit 1
+fi
+
+sudo_if_needed() {
+  if [ "$(id -u)" -eq 0 ]; then "$@"; else sudo "$@"; fi
+}
+
+need_apt=()
+command -v cc >/dev/null 2>&1 || need_apt+=(build-essential)
+command -v pkg-config >/dev/null 2>&1 || need_apt+=(pkg-config)
+if [ "$mode" != "--run" ]; then
+  command -v check_urdf >/dev/null 2>&1 || need_apt+=(liburdfdom-tools)
+  [ -e /usr/lib/llvm-14/lib/libclang.so ] || ls /usr/lib/x86_64-linux-gnu/libclang-*.so* >/dev/null 2>&1 || need_apt+=(libclang-dev)
+  python3 -c 'import venv, ensurepip' >/dev/null 2>&1 || need_apt+=(python3-venv)
+fi
+if [ ${#need_apt[@]} -gt 0 ]; then
+  echo "installing Debian packages: ${need_apt[*]}"
+  sudo_if_needed apt-get update -qq
+  sudo_if_needed env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need_apt[@]}"
+fi
+
+if [ "$mode" != "--run" ]; then
+  venv="$cache/venv"
+  requirements=$(ls calibration/scripts/requirements.txt server/*/scripts/requirements.txt models/*/scripts/requirements.txt 2>/dev/null || true)
+  stamp="$venv/.requirements.sha256"
+  wanted=$(cat $requirements 2>/dev/null | sha256sum | cut -d' ' -f1)
+  if [ ! -x "$venv/bin/python" ] || [ "$(cat "$stamp" 2>/dev/null)" != "$wanted" ]; then
+    echo "preparing the Python test venv in $venv"
+    python3 -m venv "$venv"
+    "$venv/bin/python" -m pip install -q --upgrade pip
+    if [ -n "$requirements" ]; then
+      # shellcheck disable=SC2046
+      "$venv/bin/python" -m pip install -q $(printf -- '-r %s ' $requirements)
+    fi
+    echo "$wanted" > "$stamp"
+  fi
+fi

@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# Runs every test of the workspace: formatting, lints, unit tests, the black-box server tests,
+# and the checks against real sensor data and official tools (OpenCV, DynamixelSDK, pyarrow).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+scripts/setup.sh
+cache="${PPTAC_CACHE:-$HOME/.cache/pptac}"
+export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$cache/target}"
+export PPTAC_PYTHON="${PPTAC_PYTHON:-$cache/venv/bin/python}"
+# The real R-Tac captures sit beside the clone in CI (../shared); tests say loudly when absent.
+if [ -z "${PPTAC_RTAC_DATASET:-}" ] && [ -d ../shared/datasets/rtac-sensor1-calibration ]; then
+  PPTAC_RTAC_DATASET="$(cd ../shared/datasets/rtac-sensor1-calibration && pwd)"
+  export PPTAC_RTAC_DATASET
+fi
+export CARGO_TERM_COLOR=never
+cargo fmt --all -- --check
+cargo clippy --workspace --all-targets --quiet -- -D warnings
+cargo build -p pptac --quiet
+cargo test --workspace --no-fail-fast
