@@ -21,7 +21,7 @@ use crate::state::{
     ArmReading, ControllerReading, DeviceReading, JointReading, LabEvent, LabSnapshot, LoopTiming,
     SensorReading,
 };
-use crate::tactile::{TactileEstimate, TactilePipeline};
+use crate::tactile::{SensorModel, TactileEstimate, TactilePipeline};
 
 /// How many ticks the timing statistics cover.
 const TIMING_WINDOW: usize = 1024;
@@ -41,10 +41,11 @@ pub struct LabDevices {
     /// Joint goals to hold at start, rad (the sim homes to its ready pose; a real hand holds
     /// where it is).
     pub initial_goal_rad: Option<JointVector>,
+    /// The sensor model of each camera at start, in `Finger::ALL` order.
+    pub sensor_models: Vec<Option<SensorModel>>,
 }
 
 /// A request to the loop.
-#[derive(Debug, Clone)]
 pub enum LoopCommand {
     /// Torque off, arm stopped, controller idle, at once.
     EStop,
@@ -56,6 +57,9 @@ pub enum LoopCommand {
     SetWristTarget(Isometry3<f64>),
     /// New tick rate, Hz.
     SetRate(f64),
+    /// A new sensor model (e.g. an accepted calibration), used from the next frame on. Built
+    /// off the loop thread: building one takes ~0.1 s.
+    SetSensorModel(Finger, Box<SensorModel>),
     /// Stop the loop thread.
     Shutdown,
 }
@@ -334,6 +338,9 @@ impl ControlLoop {
                 stopped: true,
             }
         });
+        let mut models = std::mem::take(&mut devices.sensor_models);
+        models.resize_with(4, || None);
+        let pipelines = models.into_iter().map(TactilePipeline::new).collect();
         let initial_goal =
             clamp_to_limits(&devices.initial_goal_rad.take().unwrap_or(hand.position_rad));
         let command = Command {
@@ -349,7 +356,7 @@ impl ControlLoop {
             hand_health,
             arm_health,
             camera_health,
-            pipelines: (0..4).map(|_| TactilePipeline::default()).collect(),
+            pipelines,
             tactile: [TactileEstimate::default(); 4],
             frames: [None, None, None, None],
             frame_times: Default::default(),
@@ -419,6 +426,9 @@ impl ControlLoop {
                 Ok(LoopCommand::SetJointGoals(goal)) => self.hold.set_joint_goals(goal),
                 Ok(LoopCommand::SetWristTarget(target)) => self.hold.set_wrist_target(target),
                 Ok(LoopCommand::SetRate(rate_hz)) => flow = Flow::NewRate(rate_hz),
+                Ok(LoopCommand::SetSensorModel(sensor, model)) => {
+                    self.pipelines[sensor.index()].set_model(*model)
+                }
                 Err(TryRecvError::Empty) => return flow,
             }
         }

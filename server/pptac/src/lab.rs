@@ -3,11 +3,17 @@
 use std::sync::Arc;
 
 use anyhow::{Context, bail};
+use pptac_calibration::DepthTable;
 use pptac_devices::{Arm, Finger, HandBus, LabClock, TactileCamera};
-use pptac_sim::{PlaceholderHand, READY_POSE_RAD, SimLab, SimLabConfig};
+use pptac_sim::{PlaceholderHand, READY_POSE_RAD, SimLab, SimLabConfig, rtac_intrinsics};
 
 use crate::config::{ArmConfig, CameraConfig, HandConfig, LabConfig};
 use crate::control::LabDevices;
+use crate::tactile::SensorModel;
+
+/// Force per mm of d_tac of a sensor without a calibration, N/mm (a placeholder until a
+/// sensor is pressed on a scale).
+const DEFAULT_FORCE_N_PER_MM: f64 = 1.0;
 
 /// The devices and, when any device is simulated, the simulated world behind them.
 pub struct Lab {
@@ -66,13 +72,28 @@ pub fn build(config: &LabConfig) -> anyhow::Result<Lab> {
         }
     };
     let mut cameras: Vec<Box<dyn TactileCamera>> = Vec::with_capacity(4);
+    let mut sensor_models = Vec::with_capacity(4);
     for (finger, camera) in Finger::ALL
         .into_iter()
         .zip(config.cameras.in_sensor_order())
     {
         match camera {
-            CameraConfig::Sim {} => cameras.push(Box::new(sim_lab()?.camera(finger))),
+            CameraConfig::Sim {} => {
+                let sim = sim_lab()?;
+                let optics = sim.optics(finger);
+                let model = SensorModel::default_rtac(
+                    optics.intrinsics(),
+                    &optics.params().nominal_depth_table(),
+                    DEFAULT_FORCE_N_PER_MM,
+                )
+                .with_context(|| format!("camera {finger}: default sensor model"))?;
+                sensor_models.push(Some(model));
+                cameras.push(Box::new(sim.camera(finger)));
+            }
             CameraConfig::V4l2 { device } => {
+                // Real cameras will start on the R-Tac's published intrinsics and the default
+                // depth table until calibrated.
+                let _default = (rtac_intrinsics(), DepthTable::default_rtac());
                 bail!("camera {finger}: the v4l2 backend ({device}) is not part of this build yet")
             }
         }
@@ -83,6 +104,7 @@ pub fn build(config: &LabConfig) -> anyhow::Result<Lab> {
             hand,
             arm,
             initial_goal_rad,
+            sensor_models,
         },
         clock,
         sim,

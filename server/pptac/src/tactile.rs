@@ -1,12 +1,13 @@
-//! The live tactile pipeline: frames in, deformation depth, force and contact out.
+//! The live tactile pipeline: frames in, depth, normals, d_tac, force and contact out.
+//!
+//! Each sensor runs a [`Reconstructor`] (calibration crate) built once per sensor model; a
+//! frame costs one pass into buffers owned here. Until a calibration is accepted a sensor runs
+//! on its default model (nominal pose and depth table), reported as `calibrated: false`.
 
+use pptac_calibration::{
+    AnalyticDome, DepthTable, DomeSurface, FrameSummary, ReconstructionBuffers, Reconstructor,
+};
 use pptac_devices::TactileFrame;
-
-/// Indentation above which a fingertip counts as in contact, mm.
-pub const CONTACT_THRESHOLD_MM: f64 = 0.15;
-/// Side of the blocks averaged before taking the maximum, pixels: a robust maximum that a
-/// single noisy pixel cannot set.
-const BLOCK_PX: usize = 4;
 
 /// One sensor's reading at one frame.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -15,9 +16,9 @@ pub struct TactileEstimate {
     pub deformation_depth_mm: f64,
     /// Contact force, N.
     pub force_n: f64,
-    /// Whether d_tac exceeds the contact threshold.
+    /// Whether any pixel is in contact.
     pub contact: bool,
-    /// Area indented by more than the contact threshold, mm^2.
+    /// Area in contact, mm^2.
     pub contact_area_mm2: f64,
     /// Sequence number of the frame.
     pub frame_sequence: u64,
@@ -25,88 +26,125 @@ pub struct TactileEstimate {
     pub captured_at_s: f64,
 }
 
-/// Per-sensor state of the pipeline. Until a calibration is loaded it uses the default
-/// R-Tac intensity model and takes the first frame as its no-contact reference.
-#[derive(Debug, Default)]
-pub struct TactilePipeline {
-    reference: Option<Vec<u8>>,
-    block_delta: Vec<f32>,
+/// A sensor model ready to run: a reconstructor and where it came from.
+pub struct SensorModel {
+    /// The per-pixel model.
+    pub reconstructor: Reconstructor,
+    /// Whether it comes from an accepted calibration (otherwise the default model).
+    pub calibrated: bool,
+    /// Whether the next frame should become the no-contact reference.
+    pub take_reference_from_next_frame: bool,
 }
 
-/// Default sensor model: grey levels lost at full indentation, and the depth scale of
-/// the exponential fall-off (the sim's optics use the same figures).
-const DEFAULT_CONTRAST_LEVELS: f64 = 90.0;
-const DEFAULT_DEPTH_SCALE_MM: f64 = 2.0;
-/// Default force coefficient, N per mm of d_tac.
-const DEFAULT_FORCE_N_PER_MM: f64 = 1.2;
-/// Default area of one pixel on the dome, mm^2 (about 0.1 mm per pixel at the apex).
-const DEFAULT_PIXEL_AREA_MM2: f64 = 0.01;
+impl SensorModel {
+    /// The default model of an R-Tac sensor: nominal pose, analytic dome, the given table.
+    /// Its reference is the first frame it sees (the hand must not touch anything at start).
+    pub fn default_rtac(
+        intrinsics: &pptac_calibration::CameraIntrinsics,
+        depth_table: &DepthTable,
+        force_n_per_mm: f64,
+    ) -> Result<Self, pptac_calibration::ReconstructError> {
+        let dome = DomeSurface::Analytic(AnalyticDome::rtac_default());
+        let placeholder_reference = vec![0u8; intrinsics.pixel_count()];
+        let reconstructor = Reconstructor::from_parts(
+            intrinsics,
+            &pptac_calibration::rtac_nominal_camera_from_sensor(),
+            &dome,
+            None,
+            depth_table,
+            force_n_per_mm,
+            &placeholder_reference,
+        )?;
+        Ok(Self {
+            reconstructor,
+            calibrated: false,
+            take_reference_from_next_frame: true,
+        })
+    }
+}
+
+/// Per-sensor state of the pipeline.
+#[derive(Default)]
+pub struct TactilePipeline {
+    model: Option<SensorModel>,
+    buffers: Option<ReconstructionBuffers>,
+    last_error: Option<String>,
+}
 
 impl TactilePipeline {
-    /// Whether a calibration file is in use.
+    /// A pipeline running `model` (or nothing, reporting zeros, without one).
+    pub fn new(model: Option<SensorModel>) -> Self {
+        let buffers = model
+            .as_ref()
+            .map(|model| model.reconstructor.new_buffers());
+        Self {
+            model,
+            buffers,
+            last_error: None,
+        }
+    }
+
+    /// Switches to another model at the next frame (no restart).
+    pub fn set_model(&mut self, model: SensorModel) {
+        self.buffers = Some(model.reconstructor.new_buffers());
+        self.model = Some(model);
+    }
+
+    /// Whether a calibration is in use.
     pub fn calibrated(&self) -> bool {
-        false
+        self.model.as_ref().is_some_and(|model| model.calibrated)
+    }
+
+    /// Per-pixel indentation depth of the last frame, mm (NaN outside the dome).
+    pub fn depth_map_mm(&self) -> Option<&[f32]> {
+        self.buffers
+            .as_ref()
+            .map(|buffers| buffers.depth_mm.as_slice())
+    }
+
+    /// Per-pixel unit normals of the last frame, sensor frame.
+    pub fn normal_map(&self) -> Option<&[[f32; 3]]> {
+        self.buffers
+            .as_ref()
+            .map(|buffers| buffers.normals_sensor.as_slice())
+    }
+
+    /// The last reconstruction error, if the last frame could not be used.
+    pub fn last_error(&self) -> Option<&str> {
+        self.last_error.as_deref()
     }
 
     /// Processes one frame.
     pub fn process(&mut self, frame: &TactileFrame) -> TactileEstimate {
-        let reference = self.reference.get_or_insert_with(|| frame.pixels.to_vec());
-        let width = frame.width as usize;
-        let height = frame.height as usize;
-        if reference.len() != frame.pixels.len() {
-            *reference = frame.pixels.to_vec();
-        }
-        let blocks_x = width / BLOCK_PX;
-        let blocks_y = height / BLOCK_PX;
-        self.block_delta.clear();
-        self.block_delta.resize(blocks_x * blocks_y, 0.0);
-        // Every other pixel of every other row: a quarter of the work, and still four
-        // samples per block to average the noise down.
-        for y in (0..blocks_y * BLOCK_PX).step_by(2) {
-            let reference_row = &reference[y * width..][..blocks_x * BLOCK_PX];
-            let frame_row = &frame.pixels[y * width..][..blocks_x * BLOCK_PX];
-            let blocks = &mut self.block_delta[(y / BLOCK_PX) * blocks_x..][..blocks_x];
-            for ((block, reference_px), frame_px) in blocks
-                .iter_mut()
-                .zip(reference_row.chunks_exact(BLOCK_PX))
-                .zip(frame_row.chunks_exact(BLOCK_PX))
-            {
-                let delta = i32::from(reference_px[0]) - i32::from(frame_px[0])
-                    + i32::from(reference_px[2])
-                    - i32::from(frame_px[2]);
-                *block += delta as f32;
-            }
-        }
-        let scale = 1.0 / (BLOCK_PX * BLOCK_PX / 4) as f32;
-        let mut max_delta = 0.0f32;
-        let mut contact_blocks = 0usize;
-        let contact_delta = intensity_for_depth(CONTACT_THRESHOLD_MM) as f32;
-        for value in &mut self.block_delta {
-            *value *= scale;
-            max_delta = max_delta.max(*value);
-            if *value > contact_delta {
-                contact_blocks += 1;
-            }
-        }
-        let deformation_depth_mm = depth_for_intensity(f64::from(max_delta));
-        let contact = deformation_depth_mm > CONTACT_THRESHOLD_MM;
-        TactileEstimate {
-            deformation_depth_mm,
-            force_n: deformation_depth_mm * DEFAULT_FORCE_N_PER_MM,
-            contact,
-            contact_area_mm2: (contact_blocks * BLOCK_PX * BLOCK_PX) as f64
-                * DEFAULT_PIXEL_AREA_MM2,
+        let mut estimate = TactileEstimate {
             frame_sequence: frame.sequence,
             captured_at_s: frame.captured_at.as_secs_f64(),
+            ..TactileEstimate::default()
+        };
+        let (Some(model), Some(buffers)) = (self.model.as_mut(), self.buffers.as_mut()) else {
+            return estimate;
+        };
+        if model.take_reference_from_next_frame {
+            if let Err(error) = model.reconstructor.set_reference(&frame.pixels) {
+                self.last_error = Some(error.to_string());
+                return estimate;
+            }
+            model.take_reference_from_next_frame = false;
         }
+        match model.reconstructor.reconstruct_into(&frame.pixels, buffers) {
+            Ok(summary) => {
+                self.last_error = None;
+                fill(&mut estimate, &summary);
+            }
+            Err(error) => self.last_error = Some(error.to_string()),
+        }
+        estimate
     }
 }
 
-fn depth_for_intensity(delta_levels: f64) -> f64 {
-    let fraction = (delta_levels / DEFAULT_CONTRAST_LEVELS).clamp(0.0, 0.999);
-    -DEFAULT_DEPTH_SCALE_MM * (1.0 - fraction).ln()
-}
-
-fn intensity_for_depth(depth_mm: f64) -> f64 {
-    DEFAULT_CONTRAST_LEVELS * (1.0 - (-depth_mm / DEFAULT_DEPTH_SCALE_MM).exp())
+fn fill(estimate: &mut TactileEstimate, summary: &FrameSummary) {
+    estimate.deformation_depth_mm = f64::from(summary.deformation_depth_mm);
+    estimate.force_n = f64::from(summary.force_n);
+    estimate.contact = summary.contact_pixels > 0;
+    estimate.contact_area_mm2 = f64::from(summary.contact_area_mm2);
 }

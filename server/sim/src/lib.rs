@@ -18,7 +18,7 @@ mod world;
 
 pub use devices::{SharedWorld, SimArm, SimCamera, SimFaults, SimHand, WorldHandle, render_sensor};
 pub use hand_model::{FingertipKinematics, PlaceholderHand};
-pub use lab::{SimLab, SimLabConfig};
+pub use lab::{JIG_PIN_RADIUS_MM, SimLab, SimLabConfig, rtac_intrinsics};
 pub use material::{Material, MaterialProperties, SheetSpec};
 pub use optics::{IndentationField, NoiseTable, OpticsParams, SensorOptics};
 pub use terrain::{BOOK_HEIGHT_M, Terrain, TerrainSpec};

@@ -10,7 +10,9 @@
 use std::sync::Arc;
 
 use nalgebra::{Isometry3, Point2, Point3, Vector3};
-use pptac_calibration::{AnalyticDome, CameraIntrinsics, DomeSurface, SurfaceProjection};
+use pptac_calibration::{
+    AnalyticDome, CameraIntrinsics, DepthMeasure, DepthTable, DomeSurface, SurfaceProjection,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -44,6 +46,27 @@ impl Default for OpticsParams {
 }
 
 impl OpticsParams {
+    /// The depth table that inverts this model exactly (indentation along the dome normal, as
+    /// the optics render it): the "factory" table of a simulated sensor before any ball press.
+    pub fn nominal_depth_table(&self) -> DepthTable {
+        // Entries every half grey level up to just below full contrast.
+        let step = 0.5f32;
+        let entries = (self.contrast_levels / step) as usize - 1;
+        let depth_mm = (0..=entries)
+            .map(|k| {
+                let fraction = (k as f32 * step / self.contrast_levels).min(0.995);
+                -self.depth_scale_mm * (1.0 - fraction).ln()
+            })
+            .collect();
+        DepthTable {
+            delta_step: step,
+            depth_mm,
+            contact_threshold: 3.0,
+            source: "sim optics (nominal)".to_owned(),
+            measure: DepthMeasure::AlongNormal,
+        }
+    }
+
     /// Grey levels lost at indentation `depth_mm` (the inverse of a perfect depth table).
     pub fn intensity_drop(&self, depth_mm: f32) -> f32 {
         if depth_mm <= 0.0 {
