@@ -1,0 +1,218 @@
+//! Pixel conversion of captured buffers to tightly packed 8-bit grey (pure functions).
+
+use crate::format::PixelFormat;
+
+/// Why a captured buffer could not be turned into a grey frame.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ConvertError {
+    /// The buffer holds fewer bytes than the format and size need.
+    #[error(
+        "{format:?} buffer of {got} bytes, {expected} needed for {width}x{height} (stride {stride})"
+    )]
+    TooShort {
+        /// The buffer's pixel format.
+        format: PixelFormat,
+        /// Bytes received.
+        got: usize,
+        /// Bytes needed.
+        expected: usize,
+        /// Frame width, pixels.
+        width: u32,
+        /// Frame height, pixels.
+        height: u32,
+        /// Bytes per row.
+        stride: usize,
+    },
+    /// The JPEG did not decode.
+    #[error("MJPEG frame does not decode: {0}")]
+    Jpeg(String),
+    /// The JPEG decoded to another size than negotiated.
+    #[error("MJPEG frame is {got_width}x{got_height}, {width}x{height} negotiated")]
+    WrongSize {
+        /// Decoded width, pixels.
+        got_width: u32,
+        /// Decoded height, pixels.
+        got_height: u32,
+        /// Negotiated width, pixels.
+        width: u32,
+        /// Negotiated height, pixels.
+        height: u32,
+    },
+}
+
+/// Converts one captured buffer to `width * height` grey bytes, row-major.
+///
+/// `stride` is the driver's bytes per row (`bytesperline`); 0 means tightly packed. It is
+/// ignored for MJPEG.
+pub fn to_grey(
+    format: PixelFormat,
+    data: &[u8],
+    width: u32,
+    height: u32,
+    stride: usize,
+) -> Result<Vec<u8>, ConvertError> {
+    match format {
+        PixelFormat::Grey => pick_rows(format, data, width, height, stride, 1, |row, out| {
+            out.extend_from_slice(row)
+        }),
+        PixelFormat::Yuyv => pick_rows(format, data, width, height, stride, 2, |row, out| {
+            // Y0 U Y1 V: the grey level of every pixel is its Y byte, at even offsets.
+            out.extend(row.iter().step_by(2))
+        }),
+        PixelFormat::Mjpeg => grey_from_jpeg(data, width, height),
+    }
+}
+
+fn pick_rows(
+    format: PixelFormat,
+    data: &[u8],
+    width: u32,
+    height: u32,
+    stride: usize,
+    bytes_per_pixel: usize,
+    mut pick: impl FnMut(&[u8], &mut Vec<u8>),
+) -> Result<Vec<u8>, ConvertError> {
+    let row_bytes = width as usize * bytes_per_pixel;
+    let stride = if stride == 0 { row_bytes } else { stride };
+    let rows = height as usize;
+    // The last row need not carry the stride's padding.
+    let expected = if rows == 0 {
+        0
+    } else {
+        stride * (rows - 1) + row_bytes
+    };
+    if stride < row_bytes || data.len() < expected {
+        return Err(ConvertError::TooShort {
+            format,
+            got: data.len(),
+            expected,
+            width,
+            height,
+            stride,
+        });
+    }
+    let mut grey = Vec::with_capacity(width as usize * rows);
+    for row in 0..rows {
+        let start = row * stride;
+        pick(&data[start..start + row_bytes], &mut grey);
+    }
+    Ok(grey)
+}
+
+fn grey_from_jpeg(data: &[u8], width: u32, height: u32) -> Result<Vec<u8>, ConvertError> {
+    let decoded = image::load_from_memory_with_format(data, image::ImageFormat::Jpeg)
+        .map_err(|error| ConvertError::Jpeg(error.to_string()))?;
+    if (decoded.width(), decoded.height()) != (width, height) {
+        return Err(ConvertError::WrongSize {
+            got_width: decoded.width(),
+            got_height: decoded.height(),
+            width,
+            height,
+        });
+    }
+    Ok(decoded.into_luma8().into_raw())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn grey_is_copied_without_the_stride_padding() {
+        // 3x2 pixels, 4 bytes a row; the padding bytes are 99 and must not appear.
+        let data = [1, 2, 3, 99, 4, 5, 6];
+        assert_eq!(
+            to_grey(PixelFormat::Grey, &data, 3, 2, 4).unwrap(),
+            [1, 2, 3, 4, 5, 6]
+        );
+        assert_eq!(
+            to_grey(PixelFormat::Grey, &[7, 8, 9, 10], 2, 2, 0).unwrap(),
+            [7, 8, 9, 10]
+        );
+    }
+
+    #[test]
+    fn yuyv_keeps_the_y_bytes() {
+        // Two rows of 2 pixels: Y0 U Y1 V.
+        let data = [10, 128, 20, 129, 30, 127, 40, 126];
+        assert_eq!(
+            to_grey(PixelFormat::Yuyv, &data, 2, 2, 0).unwrap(),
+            [10, 20, 30, 40]
+        );
+    }
+
+    #[test]
+    fn short_buffers_are_reported() {
+        let error = to_grey(PixelFormat::Yuyv, &[0; 7], 2, 2, 0).unwrap_err();
+        assert_eq!(
+            error,
+            ConvertError::TooShort {
+                format: PixelFormat::Yuyv,
+                got: 7,
+                expected: 8,
+                width: 2,
+                height: 2,
+                stride: 4
+            }
+        );
+        // A stride smaller than a row is a broken driver answer, not a crash.
+        assert!(to_grey(PixelFormat::Grey, &[0; 100], 8, 2, 4).is_err());
+    }
+
+    fn encode_jpeg(image: &image::GrayImage) -> Vec<u8> {
+        let mut bytes = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 95)
+            .encode_image(image)
+            .unwrap();
+        bytes
+    }
+
+    #[test]
+    fn mjpeg_decodes_to_grey_close_to_the_original() {
+        let original = image::GrayImage::from_fn(64, 48, |u, v| image::Luma([(u * 3 + v) as u8]));
+        let jpeg = encode_jpeg(&original);
+        let grey = to_grey(PixelFormat::Mjpeg, &jpeg, 64, 48, 0).unwrap();
+        assert_eq!(grey.len(), 64 * 48);
+        let worst = grey
+            .iter()
+            .zip(original.as_raw())
+            .map(|(a, b)| a.abs_diff(*b))
+            .max()
+            .unwrap();
+        assert!(worst <= 6, "JPEG round trip differs by {worst} grey levels");
+    }
+
+    #[test]
+    fn colour_mjpeg_becomes_its_luma() {
+        let rgb = image::RgbImage::from_pixel(16, 16, image::Rgb([200, 100, 50]));
+        let mut jpeg = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 95)
+            .encode_image(&rgb)
+            .unwrap();
+        let grey = to_grey(PixelFormat::Mjpeg, &jpeg, 16, 16, 0).unwrap();
+        // Rec. 709 luma of (200, 100, 50) is 118.
+        assert!(
+            grey.iter().all(|&g| g.abs_diff(118) <= 4),
+            "{:?}",
+            &grey[..4]
+        );
+    }
+
+    #[test]
+    fn broken_or_wrong_size_mjpeg_is_an_error() {
+        assert!(matches!(
+            to_grey(PixelFormat::Mjpeg, b"not a jpeg", 4, 4, 0),
+            Err(ConvertError::Jpeg(_))
+        ));
+        let jpeg = encode_jpeg(&image::GrayImage::new(8, 8));
+        assert_eq!(
+            to_grey(PixelFormat::Mjpeg, &jpeg, 640, 480, 0).unwrap_err(),
+            ConvertError::WrongSize {
+                got_width: 8,
+                got_height: 8,
+                width: 640,
+                height: 480
+            }
+        );
+    }
+}
