@@ -93,7 +93,7 @@ pub const PRESENT_BLOCK: Item = item(126, 10);
 pub const FIRST_RAM_ADDRESS: u16 = 64;
 
 /// Operating modes (address 11).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 #[repr(u8)]
 pub enum OperatingMode {

@@ -26,7 +26,7 @@ const REBOOT_TIMEOUT: std::time::Duration = std::time::Duration::from_millis(2_0
 /// offset_rad = [0.0, 0.0, 0.0, 0.0,  0.0, 0.0, 0.0, 0.0,  0.0, 0.0, 0.0, 0.0,  0.0, 0.0, 0.0, 0.0]
 /// retries = 2
 /// ```
-#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DynamixelHandConfig {
     /// Serial port of the U2D2 (a stable `/dev/serial/by-id/...` link is best).

@@ -82,13 +82,12 @@ impl Default for LoopConfig {
 pub enum HandConfig {
     /// The simulated hand. (A struct variant, so that unknown keys beside it are rejected.)
     Sim {},
-    /// Dynamixel motors on a serial port (U2D2).
+    /// Dynamixel XC330 motors on a U2D2 (Protocol 2.0); its settings in `[hand.dynamixel]`.
     Dynamixel {
-        /// Serial port, e.g. `/dev/ttyUSB0` or `/dev/serial/by-id/...`.
-        port: String,
-        /// Baud rate, bit/s.
-        #[serde(default = "default_dynamixel_baud")]
-        baud: u32,
+        /// Port, baud rate, motor ids, offsets and signs, retries (every key has a default).
+        #[serde(default)]
+        #[schema(value_type = Object)]
+        dynamixel: pptac_dynamixel::DynamixelHandConfig,
     },
 }
 
@@ -96,10 +95,6 @@ impl Default for HandConfig {
     fn default() -> Self {
         HandConfig::Sim {}
     }
-}
-
-fn default_dynamixel_baud() -> u32 {
-    4_000_000
 }
 
 /// Which driver runs the arm.
@@ -313,6 +308,7 @@ mod tests {
         let text = r#"
             [hand]
             backend = "dynamixel"
+            [hand.dynamixel]
             port = "/dev/ttyUSB0"
             [arm]
             backend = "franka"
@@ -324,13 +320,11 @@ mod tests {
             kind = "book"
         "#;
         let config = LabConfig::parse(text, "lab.toml").unwrap();
-        assert_eq!(
-            config.hand,
-            HandConfig::Dynamixel {
-                port: "/dev/ttyUSB0".into(),
-                baud: 4_000_000
-            }
-        );
+        let HandConfig::Dynamixel { dynamixel } = &config.hand else {
+            panic!("{:?}", config.hand)
+        };
+        assert_eq!(dynamixel.port, "/dev/ttyUSB0");
+        assert_eq!(dynamixel.baud, 4_000_000);
         assert_eq!(
             config.cameras.index,
             CameraConfig::V4l2 {

@@ -365,7 +365,9 @@ impl ControlLoop {
             hold: Hold::default(),
             goal_sent_rad: command.joint_goal_rad,
             command,
-            estop: false,
+            // A hand that comes up without torque (a real one does) starts under e-stop: it
+            // moves only once someone releases it.
+            estop: !hand.torque_enabled,
             tick: 0,
             timing: Timing::new(),
         }

@@ -61,8 +61,13 @@ pub fn build(config: &LabConfig) -> anyhow::Result<Lab> {
 
     let (hand, initial_goal_rad): (Box<dyn HandBus>, _) = match &config.hand {
         HandConfig::Sim {} => (Box::new(sim_lab()?.hand()), Some(READY_POSE_RAD)),
-        HandConfig::Dynamixel { port, .. } => {
-            bail!("hand: the dynamixel backend ({port}) is not part of this build yet")
+        HandConfig::Dynamixel { dynamixel } => {
+            let hand =
+                pptac_dynamixel::DynamixelHand::open(dynamixel.clone()).with_context(|| {
+                    format!("hand: cannot open the Dynamixel bus on {}", dynamixel.port)
+                })?;
+            // A real hand holds where it is at start; nothing moves until someone asks.
+            (Box::new(hand), None)
         }
     };
     let arm: Box<dyn Arm> = match &config.arm {

@@ -19,6 +19,20 @@ struct Cli {
 enum Command {
     /// Start the lab server: devices, control loop, API and dashboard.
     Serve(ServeArgs),
+    /// Emulate the hand's 16 Dynamixel XC330 motors on a pseudo-terminal (for tests and demos
+    /// without the hand): `[hand] backend = "dynamixel"` with `[hand.dynamixel] port = LINK`
+    /// then drives the emulated motors.
+    DxlEmulator {
+        /// Where to put the symlink to the emulated port, e.g. /tmp/pptac-hand.
+        #[arg(long, value_name = "PATH")]
+        link: PathBuf,
+        /// Baud rate the emulated motors are set to, bit/s.
+        #[arg(long, default_value_t = 4_000_000)]
+        baud: u32,
+        /// Motor ids, e.g. `1-16` or `1,2,5-8`.
+        #[arg(long, default_value = "1-16")]
+        ids: String,
+    },
     /// Measure the lab's performance and print the figures.
     Bench {
         #[command(subcommand)]
@@ -66,6 +80,7 @@ fn main() -> std::process::ExitCode {
             static_dir: args.static_dir,
         }),
         Command::Bench { what } => bench::run(what),
+        Command::DxlEmulator { link, baud, ids } => run_dxl_emulator(link, baud, &ids),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
@@ -75,4 +90,34 @@ fn main() -> std::process::ExitCode {
             std::process::ExitCode::FAILURE
         }
     }
+}
+
+fn run_dxl_emulator(link: PathBuf, baud: u32, ids: &str) -> anyhow::Result<()> {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let config = pptac_dynamixel::EmulatorConfig::for_cli(&link, baud, ids)?;
+    let stop = Arc::new(AtomicBool::new(false));
+    let stop_on_signal = stop.clone();
+    std::thread::spawn(move || {
+        let Ok(runtime) = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+        else {
+            return;
+        };
+        runtime.block_on(async {
+            let mut terminate = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = async { match terminate.as_mut() { Some(signal) => { signal.recv().await; } None => std::future::pending().await } } => {}
+            }
+        });
+        stop_on_signal.store(true, Ordering::Release);
+    });
+    println!(
+        "Dynamixel emulator: motors {ids} at {baud} bit/s on {}",
+        link.display()
+    );
+    pptac_dynamixel::run_emulator(config, stop)?;
+    Ok(())
 }
