@@ -12,16 +12,33 @@
 //! Units: metres, radians. Per-finger arrays follow `Finger::ALL` (thumb, index, middle,
 //! ring); joint arrays follow `pptac_devices::JOINTS`.
 
+mod bench;
+mod collision;
+mod dataset;
+mod sgd;
 mod solve;
 mod terrain;
+mod trajectory;
 
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector2, Vector3};
 use pptac_devices::{Finger, JOINT_COUNT};
 use pptac_kinematics::{HandKinematics, HandPose};
 
+pub use bench::{BenchConfig, BenchReport, SolverFigures, bench};
+pub use collision::{CollisionLimits, Rejection};
+pub use dataset::{
+    DATASET_FORMAT, Progress, ShardInfo, SynthConfig, SynthError, SynthReport, TerrainMix,
+    run_synthesis,
+};
+pub use sgd::{SgdOptions, synthesize_sgd};
 pub use solve::{FrameState, LossBreakdown, LossWeights, SolverOptions};
 pub use terrain::{
-    CONTROL_POINT_COUNT, CONTROL_SPACING_FRAMES, CubicSpline, MAX_TERRAIN_HEIGHT_M, Terrain,
+    BOOK_THICKNESS_M, CONTROL_POINT_COUNT, CONTROL_SPACING_FRAMES, CubicSpline,
+    MAX_TERRAIN_HEIGHT_M, PinchFrame, SLOPE_ANGLE_RAD, Terrain, TerrainKind,
+};
+pub use trajectory::{
+    FRAME_PERIOD_S, Trajectory, TrajectoryMeta, TrajectoryOptions, TrajectorySpec,
+    synthesize_trajectory,
 };
 
 use solve::{FrameProblem, Workspace};
@@ -40,8 +57,9 @@ pub struct PinchMotion {
     pub initial_wrist_position_m: Vector3<f64>,
     /// How far the thumb and, opposite it, each finger slide towards each other, metres.
     pub slide_m: f64,
-    /// How deep each dome is pressed into the surface (d_bar_tac), metres.
-    pub target_depth_m: f64,
+    /// How deep each dome is pressed into the surface (d_bar_tac), metres, [`Finger::ALL`]
+    /// order: dome radius minus the dome centre's distance to the surface (0: just touching).
+    pub target_depth_m: [f64; 4],
     /// Frames of the motion.
     pub frame_count: usize,
 }
@@ -74,7 +92,7 @@ impl PinchMotion {
             initial_wrist_rotation: world_from_wrist_at_palm_height_0.rotation,
             initial_wrist_position_m,
             slide_m: 0.025,
-            target_depth_m: 0.0015,
+            target_depth_m: [0.0015; 4],
             frame_count: FRAME_COUNT,
         }
     }
@@ -87,31 +105,50 @@ impl PinchMotion {
         )
     }
 
-    /// Dome-centre targets of every frame ([`Finger::ALL`] order, world frame, metres).
-    ///
-    /// Horizontal: each dome starts under its position in the initial pose; the thumb moves
-    /// `slide_m` towards the fingers' mean start, the fingers `slide_m` towards the thumb,
-    /// along the same horizontal line, with a smoothstep in time. Vertical: the surface height
-    /// under the finger plus the dome radius minus the target depth, so that the dome sphere
-    /// sinks `target_depth_m` into the surface.
-    pub fn dome_targets(&self, hand: &HandKinematics, terrain: &Terrain) -> Vec<[Point3<f64>; 4]> {
+    /// Horizontal start of each dome centre ([`Finger::ALL`] order, world x and y, metres):
+    /// under its position in the initial pose.
+    pub fn dome_starts_xy_m(&self, hand: &HandKinematics) -> [Vector2<f64>; 4] {
         let mut pose = HandPose::default();
         hand.forward(
             &self.initial_world_from_wrist(),
             &self.initial_q_rad,
             &mut pose,
         );
-        let start: [Vector2<f64>; 4] =
-            std::array::from_fn(|f| pose.dome_centre_world_m[f].coords.xy());
+        std::array::from_fn(|f| pose.dome_centre_world_m[f].coords.xy())
+    }
+
+    /// The pinch's horizontal frame: origin half-way between the thumb's start and the
+    /// fingers' mean start, `u` from the thumb towards the fingers.
+    pub fn pinch_frame(&self, hand: &HandKinematics) -> PinchFrame {
+        let start = self.dome_starts_xy_m(hand);
         let thumb = start[Finger::Thumb.index()];
         let fingers_mean = [Finger::Index, Finger::Middle, Finger::Ring]
             .iter()
             .map(|f| start[f.index()])
             .sum::<Vector2<f64>>()
             / 3.0;
-        let towards_fingers = (fingers_mean - thumb)
+        let towards = (fingers_mean - thumb)
             .try_normalize(1e-9)
             .unwrap_or(Vector2::x());
+        let origin = (thumb + fingers_mean) / 2.0;
+        PinchFrame {
+            origin_m: [origin.x, origin.y],
+            towards_fingers: [towards.x, towards.y],
+        }
+    }
+
+    /// Dome-centre targets of every frame ([`Finger::ALL`] order, world frame, metres).
+    ///
+    /// Horizontal: each dome starts under its position in the initial pose; the thumb moves
+    /// `slide_m` towards the fingers' mean start, the fingers `slide_m` towards the thumb,
+    /// along the same horizontal line, with a smoothstep in time. Vertical: above the surface
+    /// point under (x, y), so that the centre's distance to the surface (along the local
+    /// normal, exact for planes) is the dome radius minus the finger's target depth: the dome
+    /// sphere sinks `target_depth_m` into the surface.
+    pub fn dome_targets(&self, hand: &HandKinematics, terrain: &Terrain) -> Vec<[Point3<f64>; 4]> {
+        let start = self.dome_starts_xy_m(hand);
+        let frame = self.pinch_frame(hand);
+        let towards_fingers = Vector2::new(frame.towards_fingers[0], frame.towards_fingers[1]);
         let last = self.frame_count.saturating_sub(1).max(1) as f64;
         (0..self.frame_count)
             .map(|i| {
@@ -121,9 +158,10 @@ impl PinchMotion {
                     let finger = Finger::ALL[f];
                     let direction = if finger == Finger::Thumb { 1.0 } else { -1.0 };
                     let xy = start[f] + towards_fingers * (direction * self.slide_m * progress);
-                    let height = terrain.height_m(finger, i as f64) + hand.dome_radius_m(finger)
-                        - self.target_depth_m;
-                    Point3::new(xy.x, xy.y, height)
+                    let (height, [gx, gy]) =
+                        terrain.height_and_gradient(finger, i as f64, [xy.x, xy.y]);
+                    let clearance = hand.dome_radius_m(finger) - self.target_depth_m[f];
+                    Point3::new(xy.x, xy.y, height + clearance * (1.0 + gx * gx + gy * gy).sqrt())
                 })
             })
             .collect()
@@ -173,6 +211,46 @@ pub fn synthesize(
     options: &SolverOptions,
 ) -> Vec<SynthFrame> {
     let targets = motion.dome_targets(hand, terrain);
+    let mut frames = Vec::with_capacity(targets.len());
+    synthesize_with(hand, motion, &targets, weights, options, |frame, _| {
+        frames.push(frame)
+    });
+    frames
+}
+
+/// [`synthesize`] for given dome targets (one `[Point3; 4]` per frame), handing each solved
+/// frame and its forward kinematics to `visit` instead of collecting them.
+pub fn synthesize_with(
+    hand: &HandKinematics,
+    motion: &PinchMotion,
+    targets: &[[Point3<f64>; 4]],
+    weights: &LossWeights,
+    options: &SolverOptions,
+    visit: impl FnMut(SynthFrame, &HandPose),
+) {
+    run_frames(
+        hand,
+        motion,
+        targets,
+        weights,
+        options.extrapolate_warm_start,
+        |problem, start, work| problem.solve(start, options, work),
+        visit,
+    );
+}
+
+/// The frame loop shared by the solvers: frame i's problem is anchored on frame i - 1's
+/// solution and starts from it (or from its linear extrapolation); `solve` must leave the
+/// FK of its answer in `work.pose`.
+pub(crate) fn run_frames(
+    hand: &HandKinematics,
+    motion: &PinchMotion,
+    targets: &[[Point3<f64>; 4]],
+    weights: &LossWeights,
+    extrapolate_warm_start: bool,
+    mut solve: impl FnMut(&FrameProblem<'_>, FrameState, &mut Workspace) -> solve::FrameSolution,
+    mut visit: impl FnMut(SynthFrame, &HandPose),
+) {
     let xy = [
         motion.initial_wrist_position_m.x,
         motion.initial_wrist_position_m.y,
@@ -182,10 +260,9 @@ pub fn synthesize(
         wrist_rotation: motion.initial_wrist_rotation,
         wrist_height_m: motion.initial_wrist_position_m.z,
     };
+    let mut older: Option<FrameState> = None;
     let mut work = Workspace::default();
-    let mut pose = HandPose::default();
-    let mut frames = Vec::with_capacity(targets.len());
-    for frame_targets in &targets {
+    for frame_targets in targets {
         let problem = FrameProblem {
             hand,
             weights,
@@ -195,29 +272,28 @@ pub fn synthesize(
             previous_rotation: state.wrist_rotation,
             previous_height_m: state.wrist_height_m,
         };
-        let solution = problem.solve(state, options, &mut work);
+        let start = match older {
+            Some(older) if extrapolate_warm_start => state.extrapolated(&older),
+            _ => state,
+        };
+        let solution = solve(&problem, start, &mut work);
+        older = Some(state);
         state = solution.state;
-        let world_from_wrist = state.world_from_wrist(xy);
-        hand.forward(&world_from_wrist, &state.q_rad, &mut pose);
-        let rotation = state.wrist_rotation.to_rotation_matrix();
-        let m = rotation.matrix();
-        frames.push(SynthFrame {
-            q_rad: state.q_rad,
-            world_from_wrist,
-            wrist_rotation_6d: [
-                m[(0, 0)],
-                m[(1, 0)],
-                m[(2, 0)],
-                m[(0, 1)],
-                m[(1, 1)],
-                m[(2, 1)],
-            ],
-            wrist_height_m: state.wrist_height_m,
-            dome_target_world_m: *frame_targets,
-            dome_centre_world_m: pose.dome_centre_world_m,
-            loss: solution.loss,
-            iterations: solution.iterations,
-        });
+        let pose = &work.pose;
+        visit(
+            SynthFrame {
+                q_rad: state.q_rad,
+                world_from_wrist: state.world_from_wrist(xy),
+                wrist_rotation_6d: pptac_state::rotation_6d(
+                    &state.wrist_rotation.to_rotation_matrix(),
+                ),
+                wrist_height_m: state.wrist_height_m,
+                dome_target_world_m: *frame_targets,
+                dome_centre_world_m: pose.dome_centre_world_m,
+                loss: solution.loss,
+                iterations: solution.iterations,
+            },
+            pose,
+        );
     }
-    frames
 }

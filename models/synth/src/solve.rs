@@ -1,15 +1,19 @@
 //! Per-frame Levenberg-Marquardt over 16 hand joints, wrist rotation and wrist height.
+//!
+//! Built for throughput: the normal equations are assembled directly from the block structure
+//! (each dome depends only on its finger's 4 joints and the 4 wrist unknowns), the dome
+//! Jacobians come from the forward-kinematics pose without the 17 keypoint Jacobians, a
+//! candidate's pose is kept when it is accepted (no second FK), and a step whose predicted
+//! decrease is negligible ends the frame without being evaluated. Nothing allocates.
 
 use nalgebra::{
     Isometry3, Matrix3, Point3, SMatrix, SVector, Translation3, UnitQuaternion, Vector3,
 };
 use pptac_devices::{Finger, JOINT_COUNT};
-use pptac_kinematics::{
-    HandJacobians, HandKinematics, HandPose, WRIST_ROTATION_COLUMN, WRIST_TRANSLATION_COLUMN,
-};
+use pptac_kinematics::{HandKinematics, HandPose};
 
 /// Unknowns per frame: 16 joints, a wrist rotation increment (3), the wrist height (1).
-const VARIABLES: usize = JOINT_COUNT + 4;
+pub(crate) const VARIABLES: usize = JOINT_COUNT + 4;
 const ROTATION_VARIABLE: usize = JOINT_COUNT;
 const HEIGHT_VARIABLE: usize = JOINT_COUNT + 3;
 /// Residuals: 4 dome centres (12), 16 joint deviations, wrist rotation (3) and height (1).
@@ -18,8 +22,9 @@ const DELTA_ROW: usize = 12;
 const WRIST_ROTATION_ROW: usize = 12 + JOINT_COUNT;
 const WRIST_HEIGHT_ROW: usize = WRIST_ROTATION_ROW + 3;
 
-type Residual = SVector<f64, RESIDUALS>;
-type Jacobian = SMatrix<f64, RESIDUALS, VARIABLES>;
+pub(crate) type Residual = SVector<f64, RESIDUALS>;
+pub(crate) type Normal = SMatrix<f64, VARIABLES, VARIABLES>;
+pub(crate) type Gradient = SVector<f64, VARIABLES>;
 
 /// Weights of the three loss terms (each a sum of squares).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -57,17 +62,37 @@ pub struct SolverOptions {
     pub initial_damping: f64,
     /// Stop when a step's largest component is below this (rad or m).
     pub step_tolerance: f64,
-    /// Stop when an accepted step lowers the loss by less than this fraction of it.
+    /// Stop when a step would lower the loss (accepted, or predicted by the local quadratic
+    /// model) by less than this fraction of it.
     pub relative_loss_tolerance: f64,
+    /// Start each frame from the previous one extrapolated linearly (`2 x[i-1] - x[i-2]`)
+    /// rather than from the previous one itself.
+    pub extrapolate_warm_start: bool,
+}
+
+impl SolverOptions {
+    /// Tight tolerances and no extrapolation: the reference solution the fast defaults are
+    /// compared with.
+    pub fn converged() -> Self {
+        Self {
+            max_iterations: 100,
+            initial_damping: 1e-3,
+            step_tolerance: 1e-12,
+            relative_loss_tolerance: 1e-12,
+            extrapolate_warm_start: false,
+        }
+    }
 }
 
 impl Default for SolverOptions {
+    /// The fast settings of the dataset (see docs/synth.md for what they cost in loss).
     fn default() -> Self {
         Self {
-            max_iterations: 50,
-            initial_damping: 1e-3,
-            step_tolerance: 1e-9,
-            relative_loss_tolerance: 1e-9,
+            max_iterations: 30,
+            initial_damping: 1e-4,
+            step_tolerance: 1e-7,
+            relative_loss_tolerance: 1e-4,
+            extrapolate_warm_start: true,
         }
     }
 }
@@ -91,6 +116,18 @@ impl FrameState {
             Translation3::new(wrist_xy_m[0], wrist_xy_m[1], self.wrist_height_m),
             self.wrist_rotation,
         )
+    }
+
+    /// `2 self - older` (joints, height; the rotation turned once more by older -> self):
+    /// the linear extrapolation used as a warm start.
+    pub(crate) fn extrapolated(&self, older: &FrameState) -> FrameState {
+        FrameState {
+            q_rad: std::array::from_fn(|k| 2.0 * self.q_rad[k] - older.q_rad[k]),
+            wrist_rotation: self.wrist_rotation
+                * older.wrist_rotation.inverse()
+                * self.wrist_rotation,
+            wrist_height_m: 2.0 * self.wrist_height_m - older.wrist_height_m,
+        }
     }
 }
 
@@ -123,11 +160,12 @@ pub(crate) struct FrameProblem<'a> {
     pub(crate) previous_height_m: f64,
 }
 
-/// Scratch space reused over frames and iterations (FK output, Jacobians).
+/// Scratch space reused over frames and iterations: the pose of the current state and of
+/// the candidate being tried (swapped when the candidate is accepted).
 #[derive(Default)]
 pub(crate) struct Workspace {
-    pose: HandPose,
-    jacobians: HandJacobians,
+    pub(crate) pose: HandPose,
+    candidate: HandPose,
 }
 
 /// How a frame's solve ended.
@@ -137,64 +175,140 @@ pub(crate) struct FrameSolution {
     pub(crate) iterations: usize,
 }
 
-impl FrameProblem<'_> {
-    fn residual(
-        &self,
-        state: &FrameState,
-        work: &mut Workspace,
-        jacobian: Option<&mut Jacobian>,
-    ) -> Residual {
-        let w = self.weights;
-        let (s_ee, s_delta) = (w.end_effector_per_m2.sqrt(), w.delta_per_rad2.sqrt());
-        let (s_rot, s_height) = (
-            w.wrist_rotation_per_rad2.sqrt(),
-            w.wrist_height_per_m2.sqrt(),
-        );
-        let wrist = state.world_from_wrist(self.wrist_xy_m);
-        let mut r = Residual::zeros();
-        let turn = (state.wrist_rotation * self.previous_rotation.inverse()).scaled_axis();
-        if let Some(jac) = jacobian {
-            self.hand.forward_with_jacobians(
-                &wrist,
-                &state.q_rad,
-                &mut work.pose,
-                &mut work.jacobians,
-            );
-            jac.fill(0.0);
-            for finger in Finger::ALL {
-                let f = finger.index();
-                let dome = &work.jacobians.dome_centre[f];
-                let mut rows = jac.fixed_rows_mut::<3>(3 * f);
-                rows.fixed_columns_mut::<JOINT_COUNT>(0)
-                    .copy_from(&(dome.fixed_columns::<JOINT_COUNT>(0) * s_ee));
-                rows.fixed_columns_mut::<3>(ROTATION_VARIABLE)
-                    .copy_from(&(dome.fixed_columns::<3>(WRIST_ROTATION_COLUMN) * s_ee));
-                rows.column_mut(HEIGHT_VARIABLE)
-                    .copy_from(&(dome.column(WRIST_TRANSLATION_COLUMN + 2) * s_ee));
-            }
-            for k in 0..JOINT_COUNT {
-                jac[(DELTA_ROW + k, k)] = s_delta;
-            }
-            jac.fixed_view_mut::<3, 3>(WRIST_ROTATION_ROW, ROTATION_VARIABLE)
-                .copy_from(&(inverse_left_jacobian(&turn) * s_rot));
-            jac[(WRIST_HEIGHT_ROW, HEIGHT_VARIABLE)] = s_height;
-        } else {
-            self.hand.forward(&wrist, &state.q_rad, &mut work.pose);
+/// Square roots of the weights: the residual scales.
+struct Scales {
+    end_effector: f64,
+    delta: f64,
+    rotation: f64,
+    height: f64,
+}
+
+impl Scales {
+    fn new(w: &LossWeights) -> Self {
+        Self {
+            end_effector: w.end_effector_per_m2.sqrt(),
+            delta: w.delta_per_rad2.sqrt(),
+            rotation: w.wrist_rotation_per_rad2.sqrt(),
+            height: w.wrist_height_per_m2.sqrt(),
         }
+    }
+}
+
+impl FrameProblem<'_> {
+    /// Rotation from the previous frame's wrist to `state`'s, as a rotation vector.
+    fn turn(&self, state: &FrameState) -> Vector3<f64> {
+        (state.wrist_rotation * self.previous_rotation.inverse()).scaled_axis()
+    }
+
+    /// Forward kinematics of `state` into `pose`, and the weighted residuals.
+    pub(crate) fn residual(&self, state: &FrameState, pose: &mut HandPose) -> Residual {
+        let s = Scales::new(self.weights);
+        self.hand
+            .forward(&state.world_from_wrist(self.wrist_xy_m), &state.q_rad, pose);
+        let mut r = Residual::zeros();
         for f in 0..4 {
-            let error = work.pose.dome_centre_world_m[f] - self.dome_targets_m[f];
-            r.fixed_rows_mut::<3>(3 * f).copy_from(&(error * s_ee));
+            let error = pose.dome_centre_world_m[f] - self.dome_targets_m[f];
+            r.fixed_rows_mut::<3>(3 * f)
+                .copy_from(&(error * s.end_effector));
         }
         for k in 0..JOINT_COUNT {
-            r[DELTA_ROW + k] = s_delta * (state.q_rad[k] - self.initial_q_rad[k]);
+            r[DELTA_ROW + k] = s.delta * (state.q_rad[k] - self.initial_q_rad[k]);
         }
         r.fixed_rows_mut::<3>(WRIST_ROTATION_ROW)
-            .copy_from(&(turn * s_rot));
-        r[WRIST_HEIGHT_ROW] = s_height * (state.wrist_height_m - self.previous_height_m);
+            .copy_from(&(self.turn(state) * s.rotation));
+        r[WRIST_HEIGHT_ROW] = s.height * (state.wrist_height_m - self.previous_height_m);
         r
     }
 
-    fn breakdown(r: &Residual) -> LossBreakdown {
+    /// `J^T J` and `J^T r` at `state` (whose FK is `pose`, residuals `r`), assembled per
+    /// finger: dome f depends only on its chain's 4 joints and the 4 wrist unknowns.
+    pub(crate) fn normal_equations(
+        &self,
+        state: &FrameState,
+        pose: &HandPose,
+        r: &Residual,
+    ) -> (Normal, Gradient) {
+        let mut normal = Normal::zeros();
+        let gradient = self.assemble(state, pose, r, Some(&mut normal));
+        (normal, gradient)
+    }
+
+    /// `J^T r` alone (half the gradient of the loss), for first-order solvers.
+    pub(crate) fn gradient(&self, state: &FrameState, pose: &HandPose, r: &Residual) -> Gradient {
+        self.assemble(state, pose, r, None)
+    }
+
+    fn assemble(
+        &self,
+        state: &FrameState,
+        pose: &HandPose,
+        r: &Residual,
+        mut normal: Option<&mut Normal>,
+    ) -> Gradient {
+        let s = Scales::new(self.weights);
+        let mut gradient = Gradient::zeros();
+        let wrist_m = pose.world_from_wrist.translation.vector;
+        for finger in Finger::ALL {
+            let f = finger.index();
+            let chain = self.hand.chain(finger);
+            let centre = pose.dome_centre_world_m[f];
+            let mut block = SMatrix::<f64, 3, 8>::zeros();
+            for (c, &k) in chain.iter().enumerate() {
+                let lever = centre - pose.joint_origin_world_m[k];
+                block.set_column(c, &(pose.joint_axis_world[k].cross(&lever) * s.end_effector));
+            }
+            // d(centre)/dw = w x (centre - wrist) for a world rotation vector w.
+            let arm = (centre.coords - wrist_m) * s.end_effector;
+            block
+                .fixed_columns_mut::<3>(4)
+                .copy_from(&Matrix3::new(
+                    0.0, arm.z, -arm.y, -arm.z, 0.0, arm.x, arm.y, -arm.x, 0.0,
+                ));
+            block[(2, 7)] = s.end_effector;
+            let index = [
+                chain[0],
+                chain[1],
+                chain[2],
+                chain[3],
+                ROTATION_VARIABLE,
+                ROTATION_VARIABLE + 1,
+                ROTATION_VARIABLE + 2,
+                HEIGHT_VARIABLE,
+            ];
+            let local_gradient = block.transpose() * r.fixed_rows::<3>(3 * f);
+            for (a, &ia) in index.iter().enumerate() {
+                gradient[ia] += local_gradient[a];
+            }
+            if let Some(normal) = normal.as_deref_mut() {
+                let local_normal = block.transpose() * block;
+                for (a, &ia) in index.iter().enumerate() {
+                    for (b, &ib) in index.iter().enumerate() {
+                        normal[(ia, ib)] += local_normal[(a, b)];
+                    }
+                }
+            }
+        }
+        for k in 0..JOINT_COUNT {
+            gradient[k] += s.delta * r[DELTA_ROW + k];
+        }
+        let rotation = inverse_left_jacobian(&self.turn(state)) * s.rotation;
+        let rotation_gradient = rotation.transpose() * r.fixed_rows::<3>(WRIST_ROTATION_ROW);
+        let mut g = gradient.fixed_rows_mut::<3>(ROTATION_VARIABLE);
+        g += rotation_gradient;
+        gradient[HEIGHT_VARIABLE] += s.height * r[WRIST_HEIGHT_ROW];
+        if let Some(normal) = normal {
+            for k in 0..JOINT_COUNT {
+                normal[(k, k)] += s.delta * s.delta;
+            }
+            let mut rotation_block =
+                normal.fixed_view_mut::<3, 3>(ROTATION_VARIABLE, ROTATION_VARIABLE);
+            rotation_block += rotation.transpose() * rotation;
+            normal[(HEIGHT_VARIABLE, HEIGHT_VARIABLE)] += s.height * s.height;
+        }
+        gradient
+    }
+
+    pub(crate) fn breakdown(r: &Residual) -> LossBreakdown {
         LossBreakdown {
             end_effector: r.fixed_rows::<12>(0).norm_squared(),
             delta: r.fixed_rows::<JOINT_COUNT>(DELTA_ROW).norm_squared(),
@@ -204,6 +318,7 @@ impl FrameProblem<'_> {
 
     /// Levenberg-Marquardt from `start`, joints kept inside their limits (projection plus an
     /// active set: a joint on a limit whose gradient pushes it outwards is held for the step).
+    /// On return `work.pose` is the FK of the returned state.
     pub(crate) fn solve(
         &self,
         start: FrameState,
@@ -215,15 +330,13 @@ impl FrameProblem<'_> {
         for (q, &(lower, upper)) in state.q_rad.iter_mut().zip(limits) {
             *q = q.clamp(lower, upper);
         }
-        let mut jac = Jacobian::zeros();
-        let mut r = self.residual(&state, work, Some(&mut jac));
+        let mut r = self.residual(&state, &mut work.pose);
         let mut cost = r.norm_squared();
         let mut damping = f64::NAN;
         let mut iterations = 0;
-        while iterations < options.max_iterations {
+        'outer: while iterations < options.max_iterations {
             iterations += 1;
-            let mut normal = jac.transpose() * jac;
-            let mut gradient = jac.transpose() * r;
+            let (mut normal, mut gradient) = self.normal_equations(&state, &work.pose, &r);
             if damping.is_nan() {
                 damping = options.initial_damping * normal.trace() / VARIABLES as f64;
             }
@@ -237,10 +350,11 @@ impl FrameProblem<'_> {
                     gradient[k] = 0.0;
                 }
             }
-            let mut accepted = false;
-            let mut step_size = 0.0;
             let cost_before = cost;
-            while !accepted && damping < 1e12 {
+            loop {
+                if damping >= 1e12 {
+                    break 'outer;
+                }
                 let mut damped = normal;
                 for k in 0..VARIABLES {
                     damped[(k, k)] += damping;
@@ -250,24 +364,27 @@ impl FrameProblem<'_> {
                     continue;
                 };
                 let step = -cholesky.solve(&gradient);
-                step_size = step.amax();
+                // Decrease the Gauss-Newton model predicts: -(2 g.s + s^T N s).
+                let predicted = -(2.0 * gradient.dot(&step) + (normal * step).dot(&step));
+                if step.amax() < options.step_tolerance
+                    || predicted < options.relative_loss_tolerance * cost_before
+                {
+                    break 'outer;
+                }
                 let candidate = apply_step(&state, &step, limits);
-                let candidate_r = self.residual(&candidate, work, None);
+                let candidate_r = self.residual(&candidate, &mut work.candidate);
                 let candidate_cost = candidate_r.norm_squared();
                 if candidate_cost < cost {
                     state = candidate;
-                    r = self.residual(&state, work, Some(&mut jac));
+                    std::mem::swap(&mut work.pose, &mut work.candidate);
+                    r = candidate_r;
                     cost = candidate_cost;
                     damping = (damping / 3.0).max(1e-12);
-                    accepted = true;
-                } else {
-                    damping *= 4.0;
+                    break;
                 }
+                damping *= 4.0;
             }
-            if !accepted
-                || step_size < options.step_tolerance
-                || cost_before - cost < options.relative_loss_tolerance * cost_before
-            {
+            if cost_before - cost < options.relative_loss_tolerance * cost_before {
                 break;
             }
         }
@@ -279,9 +396,9 @@ impl FrameProblem<'_> {
     }
 }
 
-fn apply_step(
+pub(crate) fn apply_step(
     state: &FrameState,
-    step: &SVector<f64, VARIABLES>,
+    step: &Gradient,
     limits: &[(f64, f64); JOINT_COUNT],
 ) -> FrameState {
     let mut next = *state;
@@ -309,6 +426,7 @@ fn inverse_left_jacobian(phi: &Vector3<f64>) -> Matrix3<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use pptac_kinematics::{HandJacobians, WRIST_ROTATION_COLUMN, WRIST_TRANSLATION_COLUMN};
 
     #[test]
     fn inverse_left_jacobian_matches_finite_differences() {
@@ -332,5 +450,62 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// The block-assembled normal equations equal J^T J and J^T r of the dense Jacobian built
+    /// from the kinematics crate's own dome Jacobians.
+    #[test]
+    fn block_normal_equations_match_the_dense_jacobian() {
+        let hand = HandKinematics::pptac().unwrap();
+        let weights = LossWeights::default();
+        let targets = [
+            Point3::new(0.1, 0.05, 0.01),
+            Point3::new(0.2, 0.06, 0.02),
+            Point3::new(0.2, 0.0, 0.015),
+            Point3::new(0.2, -0.05, 0.0),
+        ];
+        let initial = [0.2; JOINT_COUNT];
+        let problem = FrameProblem {
+            hand: &hand,
+            weights: &weights,
+            wrist_xy_m: [0.01, -0.02],
+            dome_targets_m: &targets,
+            initial_q_rad: &initial,
+            previous_rotation: UnitQuaternion::from_euler_angles(0.1, 1.5, 0.2),
+            previous_height_m: 0.1,
+        };
+        let state = FrameState {
+            q_rad: std::array::from_fn(|k| 0.3 + 0.02 * k as f64),
+            wrist_rotation: UnitQuaternion::from_euler_angles(0.15, 1.45, 0.25),
+            wrist_height_m: 0.12,
+        };
+        let mut pose = HandPose::default();
+        let r = problem.residual(&state, &mut pose);
+        let (normal, gradient) = problem.normal_equations(&state, &pose, &r);
+
+        let mut jacobians = HandJacobians::default();
+        hand.jacobians(&pose, &mut jacobians);
+        let s = Scales::new(&weights);
+        let mut jac = SMatrix::<f64, RESIDUALS, VARIABLES>::zeros();
+        for f in 0..4 {
+            let dome = &jacobians.dome_centre[f];
+            let mut rows = jac.fixed_rows_mut::<3>(3 * f);
+            rows.fixed_columns_mut::<JOINT_COUNT>(0)
+                .copy_from(&(dome.fixed_columns::<JOINT_COUNT>(0) * s.end_effector));
+            rows.fixed_columns_mut::<3>(ROTATION_VARIABLE)
+                .copy_from(&(dome.fixed_columns::<3>(WRIST_ROTATION_COLUMN) * s.end_effector));
+            rows.column_mut(HEIGHT_VARIABLE)
+                .copy_from(&(dome.column(WRIST_TRANSLATION_COLUMN + 2) * s.end_effector));
+        }
+        for k in 0..JOINT_COUNT {
+            jac[(DELTA_ROW + k, k)] = s.delta;
+        }
+        jac.fixed_view_mut::<3, 3>(WRIST_ROTATION_ROW, ROTATION_VARIABLE)
+            .copy_from(&(inverse_left_jacobian(&problem.turn(&state)) * s.rotation));
+        jac[(WRIST_HEIGHT_ROW, HEIGHT_VARIABLE)] = s.height;
+        let dense_normal = jac.transpose() * jac;
+        let dense_gradient = jac.transpose() * r;
+        assert!((normal - dense_normal).amax() < 1e-9 * dense_normal.amax());
+        assert!((gradient - dense_gradient).amax() < 1e-9 * dense_gradient.amax());
     }
 }

@@ -63,24 +63,107 @@ impl CubicSpline {
     }
 }
 
-/// The surface height under each finger along the motion, metres above the table plane
-/// (world z = 0), as a function of the frame index. [`Finger::ALL`] order.
+/// Which terrain a trajectory is synthesised on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum TerrainKind {
+    /// Random per-finger height profiles ([`Terrain::random`]): the training terrains.
+    RandomTracks,
+    /// Evaluation case: the flat table.
+    Plane,
+    /// Evaluation case: a plane tilted by [`SLOPE_ANGLE_RAD`], rising from the thumb towards
+    /// the fingers.
+    Slope,
+    /// Evaluation case: a [`BOOK_THICKNESS_M`] book under the fingers, its edge half-way
+    /// between the thumb and the fingers; the thumb stays on the table.
+    Book,
+    /// Evaluation case: a fixed smooth, randomly curved surface (sum of plane waves).
+    Curved,
+}
+
+impl TerrainKind {
+    /// The four evaluation terrains of the paper, in its order.
+    pub const EVALUATION: [TerrainKind; 4] = [
+        TerrainKind::Plane,
+        TerrainKind::Slope,
+        TerrainKind::Book,
+        TerrainKind::Curved,
+    ];
+
+    /// Lower-case name used in metadata (`random_tracks`, `plane`, `slope`, `book`, `curved`).
+    pub fn name(self) -> &'static str {
+        match self {
+            TerrainKind::RandomTracks => "random_tracks",
+            TerrainKind::Plane => "plane",
+            TerrainKind::Slope => "slope",
+            TerrainKind::Book => "book",
+            TerrainKind::Curved => "curved",
+        }
+    }
+}
+
+/// Tilt of the evaluation slope, radians (10 degrees).
+pub const SLOPE_ANGLE_RAD: f64 = 10.0 * std::f64::consts::PI / 180.0;
+
+/// Thickness of the evaluation book, metres.
+pub const BOOK_THICKNESS_M: f64 = 0.02;
+
+/// Plane waves of the curved evaluation surface: (amplitude m, wavelength m, direction rad,
+/// phase rad). Fixed numbers (drawn once), so that every dataset shares the same surface;
+/// heights stay within [0, 3] cm around its 1.5 cm mean.
+const CURVED_WAVES: [(f64, f64, f64, f64); 3] = [
+    (0.006, 0.140, 0.35, 1.1),
+    (0.004, 0.090, 2.10, 4.0),
+    (0.003, 0.060, -0.80, 2.6),
+];
+const CURVED_MEAN_HEIGHT_M: f64 = 0.015;
+
+/// The pinch's own horizontal frame: origin half-way between the thumb's and the fingers'
+/// start, `u` from the thumb towards the fingers. World surfaces are placed in it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PinchFrame {
+    /// Origin, world x and y, metres.
+    pub origin_m: [f64; 2],
+    /// Unit direction from the thumb towards the fingers, world x and y.
+    pub towards_fingers: [f64; 2],
+}
+
+impl PinchFrame {
+    /// Coordinate of `xy` along [`PinchFrame::towards_fingers`], metres from the origin.
+    pub fn u_m(&self, xy: [f64; 2]) -> f64 {
+        (xy[0] - self.origin_m[0]) * self.towards_fingers[0]
+            + (xy[1] - self.origin_m[1]) * self.towards_fingers[1]
+    }
+}
+
+/// The surface the domes press into, metres above the table plane (world z = 0).
+///
+/// Two families: random per-finger tracks, where each finger has its own height profile as a
+/// function of the frame index (the paper's training terrains: a finger's surface is only
+/// known along its own path, and is locally level), and world surfaces h(x, y) (the
+/// evaluation cases), shared by the whole hand.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Terrain {
-    fingers: [CubicSpline; 4],
+pub enum Terrain {
+    /// Per finger ([`Finger::ALL`] order), height as a function of the frame index.
+    Tracks([CubicSpline; 4]),
+    /// A world height field.
+    Surface {
+        /// Which evaluation case.
+        kind: TerrainKind,
+        /// Where the surface sits relative to the pinch.
+        frame: PinchFrame,
+    },
 }
 
 impl Terrain {
     /// Terrain through given control heights (metres) at frames 0, 25, 50, 75, 100, per finger
     /// in [`Finger::ALL`] order.
     pub fn from_control_heights(heights_m: [[f64; CONTROL_POINT_COUNT]; 4]) -> Self {
-        Self {
-            fingers: heights_m
-                .map(|values| CubicSpline::natural(CONTROL_SPACING_FRAMES as f64, values)),
-        }
+        Terrain::Tracks(
+            heights_m.map(|values| CubicSpline::natural(CONTROL_SPACING_FRAMES as f64, values)),
+        )
     }
 
-    /// A flat table: zero height everywhere.
+    /// A flat table as tracks: zero height everywhere.
     pub fn flat() -> Self {
         Self::from_control_heights([[0.0; CONTROL_POINT_COUNT]; 4])
     }
@@ -94,20 +177,106 @@ impl Terrain {
         }))
     }
 
-    /// Height of the surface under `finger` at frame `frame` (fractional frames allowed),
-    /// metres.
-    pub fn height_m(&self, finger: Finger, frame: f64) -> f64 {
-        self.fingers[finger.index()].value(frame)
+    /// One of the evaluation surfaces placed in `frame`; `RandomTracks` gives the flat tracks.
+    pub fn evaluation(kind: TerrainKind, frame: PinchFrame) -> Self {
+        match kind {
+            TerrainKind::RandomTracks => Self::flat(),
+            _ => Terrain::Surface { kind, frame },
+        }
+    }
+
+    /// Which kind of terrain this is.
+    pub fn kind(&self) -> TerrainKind {
+        match self {
+            Terrain::Tracks(_) => TerrainKind::RandomTracks,
+            Terrain::Surface { kind, .. } => *kind,
+        }
+    }
+
+    /// Control heights of random tracks ([`Finger::ALL`] order), metres; `None` for surfaces.
+    pub fn control_heights_m(&self) -> Option<[[f64; CONTROL_POINT_COUNT]; 4]> {
+        match self {
+            Terrain::Tracks(splines) => Some(splines.clone().map(|s| s.values)),
+            Terrain::Surface { .. } => None,
+        }
+    }
+
+    /// Height of the surface under `finger` at frame `frame` (fractional frames allowed) and
+    /// world point `xy_m`, metres, with its gradient (dh/dx, dh/dy). Tracks ignore `xy_m`
+    /// and are locally level (gradient 0); surfaces ignore the finger and the frame.
+    pub fn height_and_gradient(
+        &self,
+        finger: Finger,
+        frame: f64,
+        xy_m: [f64; 2],
+    ) -> (f64, [f64; 2]) {
+        match self {
+            Terrain::Tracks(splines) => (splines[finger.index()].value(frame), [0.0, 0.0]),
+            Terrain::Surface { kind, frame } => surface_height_and_gradient(*kind, frame, xy_m),
+        }
+    }
+
+    /// Height under `finger` at `frame` and `xy_m`, metres (see
+    /// [`Terrain::height_and_gradient`]).
+    pub fn height_m(&self, finger: Finger, frame: f64, xy_m: [f64; 2]) -> f64 {
+        self.height_and_gradient(finger, frame, xy_m).0
+    }
+
+    /// Height under a point of the palm, metres: the surface at `xy_m`, or for tracks the
+    /// highest finger track at that frame (the palm spans all fingers).
+    pub fn palm_height_m(&self, frame: f64, xy_m: [f64; 2]) -> f64 {
+        match self {
+            Terrain::Tracks(splines) => splines
+                .iter()
+                .map(|s| s.value(frame))
+                .fold(f64::NEG_INFINITY, f64::max),
+            Terrain::Surface { kind, frame } => surface_height_and_gradient(*kind, frame, xy_m).0,
+        }
     }
 }
 
-/// splitmix64 mapped to [0, 1): enough for terrain sampling, and no dependency.
-fn unit_interval(state: &mut u64) -> f64 {
+fn surface_height_and_gradient(kind: TerrainKind, frame: &PinchFrame, xy: [f64; 2]) -> (f64, [f64; 2]) {
+    let [ux, uy] = frame.towards_fingers;
+    match kind {
+        TerrainKind::RandomTracks | TerrainKind::Plane => (0.0, [0.0, 0.0]),
+        TerrainKind::Slope => {
+            // Zero under the pinch's middle; the thumb side dips below the table plane, which
+            // is fine: the wrist height is free.
+            let t = SLOPE_ANGLE_RAD.tan();
+            (t * frame.u_m(xy), [t * ux, t * uy])
+        }
+        TerrainKind::Book => {
+            let height = if frame.u_m(xy) >= 0.0 { BOOK_THICKNESS_M } else { 0.0 };
+            (height, [0.0, 0.0])
+        }
+        TerrainKind::Curved => {
+            let mut height = CURVED_MEAN_HEIGHT_M;
+            let mut gradient = [0.0, 0.0];
+            for (amplitude, wavelength, direction, phase) in CURVED_WAVES {
+                let k = 2.0 * std::f64::consts::PI / wavelength;
+                let (kx, ky) = (k * direction.cos(), k * direction.sin());
+                let arg = kx * xy[0] + ky * xy[1] + phase;
+                height += amplitude * arg.sin();
+                gradient[0] += amplitude * kx * arg.cos();
+                gradient[1] += amplitude * ky * arg.cos();
+            }
+            (height, gradient)
+        }
+    }
+}
+
+/// One splitmix64 step: a well-mixed 64-bit value from a counter (no dependency).
+pub(crate) fn splitmix64(state: &mut u64) -> u64 {
     *state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
     let mut z = *state;
     z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    (z ^ (z >> 31)) as f64 / (u64::MAX as f64 + 1.0)
+    z ^ (z >> 31)
+}
+
+/// splitmix64 mapped to [0, 1): enough for terrain sampling.
+pub(crate) fn unit_interval(state: &mut u64) -> f64 {
+    splitmix64(state) as f64 / (u64::MAX as f64 + 1.0)
 }
 
 #[cfg(test)]
@@ -144,9 +313,58 @@ mod tests {
         assert_ne!(a, Terrain::random(2));
         for finger in Finger::ALL {
             for k in 0..CONTROL_POINT_COUNT {
-                let h = a.height_m(finger, (k * CONTROL_SPACING_FRAMES) as f64);
+                let h = a.height_m(finger, (k * CONTROL_SPACING_FRAMES) as f64, [0.0, 0.0]);
                 assert!((0.0..=MAX_TERRAIN_HEIGHT_M).contains(&h), "{h}");
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod surface_tests {
+    use super::*;
+
+    #[test]
+    fn surface_gradients_match_finite_differences() {
+        let frame = PinchFrame {
+            origin_m: [0.1, 0.02],
+            towards_fingers: [0.8, 0.6],
+        };
+        for kind in [TerrainKind::Slope, TerrainKind::Curved] {
+            let terrain = Terrain::evaluation(kind, frame);
+            let xy = [0.13, -0.01];
+            let (_, gradient) = terrain.height_and_gradient(Finger::Index, 0.0, xy);
+            let h = 1e-6;
+            for axis in 0..2 {
+                let mut plus = xy;
+                let mut minus = xy;
+                plus[axis] += h;
+                minus[axis] -= h;
+                let numeric = (terrain.height_m(Finger::Index, 0.0, plus)
+                    - terrain.height_m(Finger::Index, 0.0, minus))
+                    / (2.0 * h);
+                assert!((numeric - gradient[axis]).abs() < 1e-7, "{kind:?} {axis}");
+            }
+        }
+        let slope = Terrain::evaluation(TerrainKind::Slope, frame);
+        let (_, g) = slope.height_and_gradient(Finger::Thumb, 0.0, [0.0, 0.0]);
+        assert!(((g[0] * g[0] + g[1] * g[1]).sqrt() - SLOPE_ANGLE_RAD.tan()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn book_is_a_step_at_the_pinch_middle_and_curved_stays_in_range() {
+        let frame = PinchFrame {
+            origin_m: [0.0, 0.0],
+            towards_fingers: [1.0, 0.0],
+        };
+        let book = Terrain::evaluation(TerrainKind::Book, frame);
+        assert_eq!(book.height_m(Finger::Thumb, 0.0, [-0.01, 0.3]), 0.0);
+        assert_eq!(book.height_m(Finger::Index, 0.0, [0.01, -0.3]), BOOK_THICKNESS_M);
+        let curved = Terrain::evaluation(TerrainKind::Curved, frame);
+        for i in 0..400 {
+            let xy = [-0.2 + 0.001 * i as f64, 0.05 - 0.0003 * i as f64];
+            let h = curved.height_m(Finger::Ring, 0.0, xy);
+            assert!((0.0..=MAX_TERRAIN_HEIGHT_M).contains(&h), "{h}");
         }
     }
 }

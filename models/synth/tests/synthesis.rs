@@ -98,7 +98,7 @@ fn nominal_pinch_on_a_flat_table_reaches_every_target() {
     for frame in &frames {
         for finger in Finger::ALL {
             let z = frame.dome_centre_world_m[finger.index()].z;
-            let expected = hand.dome_radius_m(finger) - motion.target_depth_m;
+            let expected = hand.dome_radius_m(finger) - motion.target_depth_m[finger.index()];
             assert!((z - expected).abs() < 0.5e-3, "{finger}: {z}");
         }
     }
@@ -113,8 +113,8 @@ fn pinch_over_random_terrains_follows_each_finger_s_surface() {
         for (i, frame) in frames.iter().enumerate() {
             for finger in Finger::ALL {
                 let above = frame.dome_centre_world_m[finger.index()].z
-                    - terrain.height_m(finger, i as f64);
-                let expected = hand.dome_radius_m(finger) - motion.target_depth_m;
+                    - terrain.height_m(finger, i as f64, [0.0, 0.0]);
+                let expected = hand.dome_radius_m(finger) - motion.target_depth_m[finger.index()];
                 assert!(
                     (above - expected).abs() < 0.5e-3,
                     "seed {seed} frame {i} {finger}"

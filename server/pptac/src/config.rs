@@ -87,7 +87,7 @@ pub enum HandConfig {
         /// Port, baud rate, motor ids, offsets and signs, retries (every key has a default).
         #[serde(default)]
         #[schema(value_type = Object)]
-        dynamixel: pptac_dynamixel::DynamixelHandConfig,
+        dynamixel: Box<pptac_dynamixel::DynamixelHandConfig>,
     },
 }
 
