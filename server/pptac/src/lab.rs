@@ -63,7 +63,7 @@ pub fn build(config: &LabConfig) -> anyhow::Result<Lab> {
         HandConfig::Sim {} => (Box::new(sim_lab()?.hand()), Some(READY_POSE_RAD)),
         HandConfig::Dynamixel { dynamixel } => {
             let hand =
-                pptac_dynamixel::DynamixelHand::open(dynamixel.clone()).with_context(|| {
+                pptac_dynamixel::DynamixelHand::open((**dynamixel).clone()).with_context(|| {
                     format!("hand: cannot open the Dynamixel bus on {}", dynamixel.port)
                 })?;
             // A real hand holds where it is at start; nothing moves until someone asks.
