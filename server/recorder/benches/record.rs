@@ -13,7 +13,8 @@ use std::time::{Duration, Instant};
 use pptac_devices::{Finger, LabTime, TactileFrame};
 use pptac_recorder::synthetic::{dome_frame, state_sample};
 use pptac_recorder::{
-    PngLevel, Recorder, RecorderConfig, RecordingMeta, cpu, decode_grey_png, encode_grey_png,
+    PngLevel, Recorder, RecorderConfig, Recording, RecordingMeta, cpu, decode_grey_png,
+    encode_grey_png,
 };
 
 const RATE_HZ: u64 = 120;
@@ -55,37 +56,96 @@ fn parse_args() -> Args {
     args
 }
 
+/// Thread CPU time (not wall time: this machine is shared, wall time measures the others).
+fn cpu_s_of(f: impl FnOnce()) -> f64 {
+    let before = cpu::thread_cpu_ns().unwrap_or(0);
+    f();
+    cpu::thread_cpu_ns().unwrap_or(0).saturating_sub(before) as f64 * 1e-9
+}
+
 fn png_costs(frames: &[TactileFrame]) {
+    const PASSES: usize = 3;
     println!(
-        "PNG of one 640x480 frame (single thread, mean over {} frames):",
-        frames.len()
+        "PNG of one 640x480 frame (thread CPU time, mean over {} encodes):",
+        PASSES * frames.len()
     );
     for level in [PngLevel::Fastest, PngLevel::Fast, PngLevel::Balanced] {
+        let passes = if level == PngLevel::Balanced {
+            1
+        } else {
+            PASSES
+        };
         let mut out = Vec::new();
         let mut bytes = 0;
-        let started = Instant::now();
-        for f in frames {
-            encode_grey_png(f.width, f.height, &f.pixels, level, &mut out).unwrap_or_default();
-            bytes += out.len();
-        }
-        let encode_ms = started.elapsed().as_secs_f64() * 1e3 / frames.len() as f64;
-        let started = Instant::now();
-        let (_, _, pixels) = decode_grey_png(&out).unwrap_or_default();
-        let decode_ms = started.elapsed().as_secs_f64() * 1e3;
+        let encode_s = cpu_s_of(|| {
+            for _ in 0..passes {
+                for f in frames {
+                    encode_grey_png(f.width, f.height, &f.pixels, level, &mut out)
+                        .unwrap_or_default();
+                    bytes += out.len();
+                }
+            }
+        });
+        let encodes = (passes * frames.len()) as f64;
+        let encode_ms = encode_s * 1e3 / encodes;
+        let mut pixels = Vec::new();
+        let decode_ms = cpu_s_of(|| {
+            for _ in 0..10 {
+                pixels = decode_grey_png(&out).unwrap_or_default().2;
+            }
+        }) * 1e3
+            / 10.0;
         assert!(
             *pixels == *frames[frames.len() - 1].pixels,
             "PNG must be lossless"
         );
-        let per_frame = bytes as f64 / frames.len() as f64;
+        let per_frame = bytes as f64 / encodes;
         println!(
-            "  {level:?}: encode {encode_ms:.2} ms, decode {decode_ms:.2} ms, {:.0} kB ({:.1}% of raw), \
-             4 x 120 Hz = {:.1} MB/s, {:.0}% of a core",
+            "  {level:?}: encode {encode_ms:.2} ms, decode {decode_ms:.2} ms, {:.0} kB ({:.1}% of raw); \
+             4 x 120 Hz: {:.1} MB/s, {:.0}% of a core",
             per_frame / 1e3,
             100.0 * per_frame / (640.0 * 480.0),
             per_frame * 480.0 / 1e6,
             encode_ms * 480.0 / 10.0,
         );
     }
+}
+
+/// What the console does with a recording: open it, fetch frames, list frame times.
+fn read_back(dir: &std::path::Path) {
+    let mut recording = None;
+    let open_s = cpu_s_of(|| recording = Recording::open(dir).ok());
+    let Some(recording) = recording else {
+        eprintln!("cannot open {}", dir.display());
+        return;
+    };
+    let count = recording.frame_count(Finger::Thumb);
+    if count == 0 {
+        return;
+    }
+    let picks: Vec<u64> = (0..20).map(|i| (i * 7919) % count).collect();
+    let random_s = cpu_s_of(|| {
+        for n in &picks {
+            let _ = recording.frame(Finger::Thumb, *n);
+        }
+    });
+    let sequential_s = cpu_s_of(|| {
+        for n in 0..count.min(120) {
+            let _ = recording.frame(Finger::Thumb, n);
+        }
+    });
+    let times_s = cpu_s_of(|| {
+        let _ = recording.frame_times(Finger::Thumb);
+    });
+    println!(
+        "read back (thread CPU): open {:.1} ms ({} state rows, {count} frames per sensor), \
+         random frame {:.2} ms, sequential frame {:.2} ms, frame_times of one sensor {:.1} ms",
+        open_s * 1e3,
+        recording.state_count(),
+        random_s * 1e3 / picks.len() as f64,
+        sequential_s * 1e3 / count.min(120) as f64,
+        times_s * 1e3
+    );
 }
 
 fn main() {
@@ -198,10 +258,11 @@ fn main() {
         raw / 1e6
     );
     println!(
-        "  CPU: process {:.2} s ({:.0}% of one core), pushing thread {:.3} s; push: mean {:.1} us, max {:.2} ms per tick (4 frames + state)",
+        "  CPU: process {:.2} s ({:.0}% of one core); pushing thread {:.1} us CPU per tick (pacing included); \
+         push wall time per tick (4 frames + state): mean {:.1} us, max {:.2} ms",
         process_cpu as f64 * 1e-9,
         100.0 * process_cpu as f64 * 1e-9 / total,
-        caller_cpu as f64 * 1e-9,
+        caller_cpu as f64 * 1e-3 / ticks.max(1) as f64,
         push_total.as_secs_f64() * 1e6 / ticks.max(1) as f64,
         push_max.as_secs_f64() * 1e3
     );
@@ -231,6 +292,7 @@ fn main() {
             summary.stats.warning().unwrap_or_default()
         }
     );
+    read_back(&dir);
     if args.keep {
         println!("  kept {}", dir.display());
     } else {

@@ -296,7 +296,12 @@ fn full_size_frames_round_trip() {
 }
 
 fn child_pushes_until_killed(dir: &Path) {
-    let handle = Recorder::start_with(dir, meta("killed"), quick_config()).expect("start");
+    // Chunks much longer than a loop turn, so that the kill finds chunks half written.
+    let config = RecorderConfig {
+        chunk_duration_s: 0.25,
+        ..quick_config()
+    };
+    let handle = Recorder::start_with(dir, meta("killed"), config).expect("start");
     let mut k = 0u64;
     loop {
         for sensor in Finger::ALL {
@@ -352,6 +357,25 @@ fn killed_writer_leaves_committed_chunks_and_resumes() {
     std::thread::sleep(Duration::from_millis(20));
     child.kill().unwrap(); // SIGKILL: no destructor, no flush
     child.wait().unwrap();
+
+    // The kill interrupted chunks being written (chunks last 250 ms, rows come every few ms):
+    // those are `*.tmp` files without a footer, which nothing reads.
+    let partial: Vec<_> = [
+        "data",
+        "images/observation.images.thumb",
+        "images/observation.images.index",
+        "images/observation.images.middle",
+        "images/observation.images.ring",
+    ]
+    .iter()
+    .flat_map(|folder| {
+        std::fs::read_dir(dir.join(folder).join("chunk-000"))
+            .unwrap()
+            .flatten()
+    })
+    .filter(|e| e.file_name().to_string_lossy().ends_with(".parquet.tmp"))
+    .collect();
+    assert!(!partial.is_empty(), "no partial chunk left by the kill");
 
     let recording = Recording::open(&dir).unwrap();
     assert_eq!(recording.status(), RecordingStatus::Incomplete);
@@ -504,14 +528,13 @@ fn full_queue_drops_and_counts_instead_of_blocking() {
     let handle = Recorder::start_with(&dir, meta("drops"), config).unwrap();
     let big = dome_frame(Finger::Ring, 1, EPISODE_START, 640, 480, 3);
     let pushed = 200;
-    let started = Instant::now();
     let mut accepted = 0;
     for _ in 0..pushed {
         accepted += u64::from(handle.push_frame(&big));
     }
-    let push_time = started.elapsed();
     let stats = handle.stats();
     let ring = &stats.streams["ring"];
+    // A blocking push would have waited for room instead of dropping.
     assert!(ring.dropped > 0, "{ring:?}");
     assert_eq!(ring.dropped + ring.queued, pushed);
     assert_eq!(ring.queued, accepted);
@@ -523,8 +546,6 @@ fn full_queue_drops_and_counts_instead_of_blocking() {
             .unwrap()
             .contains("disk cannot keep up: dropped ring")
     );
-    // 200 PNG encodes of 640x480 would take far longer than 200 non-blocking pushes.
-    assert!(push_time < Duration::from_millis(500), "{push_time:?}");
     let summary = handle.stop().unwrap();
     assert_eq!(summary.stats.streams["ring"].written, accepted);
     let recording = Recording::open(&dir).unwrap();
