@@ -9,7 +9,7 @@ use pptac_devices::{
 };
 
 use crate::optics::SensorOptics;
-use crate::world::SimWorld;
+use crate::world::{Indenter, SimWorld};
 
 /// Position resolution of the XC330 encoder, rad (4096 ticks per turn).
 const POSITION_RESOLUTION_RAD: f64 = std::f64::consts::TAU / 4096.0;
@@ -201,6 +201,11 @@ pub struct SimCamera {
     rate_hz: f64,
     last_frame_index: Option<u64>,
     sequence: u64,
+    /// The indenter last rendered and its field: an indenter stays put between frames, so its
+    /// per-pixel field is evaluated once, not at 120 Hz.
+    indenter_field: Option<(Indenter, Vec<(u32, f32)>)>,
+    terrain_field: Vec<(u32, f32)>,
+    merged_field: Vec<(u32, f32)>,
 }
 
 impl SimCamera {
@@ -220,7 +225,38 @@ impl SimCamera {
             rate_hz,
             last_frame_index: None,
             sequence: 0,
+            indenter_field: None,
+            terrain_field: Vec::new(),
+            merged_field: Vec::new(),
         }
+    }
+
+    fn render(&mut self, world: &SimWorld, noise_seed: u64) -> Vec<u8> {
+        let indenter = world.indenter(self.sensor);
+        let cached =
+            matches!((&self.indenter_field, indenter), (Some((old, _)), Some(new)) if old == new);
+        if !cached {
+            self.indenter_field = indenter.map(|indenter| {
+                let mut field = Vec::new();
+                self.optics
+                    .indentation_field(&|p, n| indenter.indentation_mm(p, n), &mut field);
+                (indenter.clone(), field)
+            });
+        }
+        self.terrain_field.clear();
+        terrain_field(world, self.sensor, &self.optics, &mut self.terrain_field);
+        let indenter_field = self
+            .indenter_field
+            .as_ref()
+            .map_or(&[][..], |(_, field)| field.as_slice());
+        merge_max(&self.terrain_field, indenter_field, &mut self.merged_field);
+        let mut pixels = vec![0u8; self.optics.intrinsics().pixel_count()];
+        self.optics.render_field(
+            &self.merged_field,
+            noise_seed ^ ((self.sensor.index() as u64) << 40),
+            &mut pixels,
+        );
+        pixels
     }
 }
 
@@ -239,7 +275,8 @@ impl TactileCamera for SimCamera {
         if self.last_frame_index == Some(frame_index) {
             return Ok(None);
         }
-        let mut shared = lock(&self.world);
+        let world = self.world.clone();
+        let mut shared = lock(&world);
         if shared.faults.cameras_lost[self.sensor.index()] {
             return Err(DeviceError::Disconnected {
                 device: format!("camera:{} (sim)", self.sensor),
@@ -248,7 +285,7 @@ impl TactileCamera for SimCamera {
         }
         shared.world.advance_to(now);
         let captured_at = pptac_devices::LabTime::from_secs_f64(frame_index as f64 / self.rate_hz);
-        let pixels = render_sensor(&shared.world, self.sensor, &self.optics, frame_index);
+        let pixels = self.render(&shared.world, frame_index);
         drop(shared);
         self.last_frame_index = Some(frame_index);
         self.sequence += 1;
@@ -263,6 +300,59 @@ impl TactileCamera for SimCamera {
     }
 }
 
+/// Indentation of a sensor's dome by the sheet/terrain, over its pixels. Most dome pixels of a
+/// touching fingertip are well above the surface: a cheap height check skips them.
+fn terrain_field(
+    world: &SimWorld,
+    sensor: Finger,
+    optics: &SensorOptics,
+    out: &mut Vec<(u32, f32)>,
+) {
+    let contact = world.contacts()[sensor.index()];
+    if contact.max_indentation_mm <= 0.0 {
+        return;
+    }
+    let world_from_sensor = contact.world_from_sensor;
+    let centre = world_from_sensor.translation.vector;
+    let reach_m = world.dome().bounding_radius_mm * 1e-3;
+    let highest_m =
+        world.terrain().max_height_near_m(centre.x, reach_m) + world.sheet().thickness_m();
+    let rotation = world_from_sensor.rotation.to_rotation_matrix();
+    let z_row = rotation.matrix().row(2).transpose() * 1e-3;
+    let field = |point: &Point3<f64>, _normal: &Vector3<f64>| {
+        if z_row.dot(&point.coords) + centre.z > highest_m {
+            return 0.0;
+        }
+        world.terrain_indentation_mm(&world_from_sensor, point)
+    };
+    optics.indentation_field(&field, out);
+}
+
+/// Merges two fields sorted by pixel, keeping the deeper indentation where both press.
+fn merge_max(a: &[(u32, f32)], b: &[(u32, f32)], out: &mut Vec<(u32, f32)>) {
+    out.clear();
+    let (mut i, mut j) = (0, 0);
+    while i < a.len() && j < b.len() {
+        match a[i].0.cmp(&b[j].0) {
+            std::cmp::Ordering::Less => {
+                out.push(a[i]);
+                i += 1;
+            }
+            std::cmp::Ordering::Greater => {
+                out.push(b[j]);
+                j += 1;
+            }
+            std::cmp::Ordering::Equal => {
+                out.push((a[i].0, a[i].1.max(b[j].1)));
+                i += 1;
+                j += 1;
+            }
+        }
+    }
+    out.extend_from_slice(&a[i..]);
+    out.extend_from_slice(&b[j..]);
+}
+
 /// Renders what `sensor` sees in `world` now: contact with the sheet/terrain plus any
 /// indenter pressed into it. `noise_seed` picks the frame's noise.
 pub fn render_sensor(
@@ -271,24 +361,17 @@ pub fn render_sensor(
     optics: &SensorOptics,
     noise_seed: u64,
 ) -> Vec<u8> {
+    let mut terrain = Vec::new();
+    terrain_field(world, sensor, optics, &mut terrain);
+    let mut pressed = Vec::new();
+    if let Some(indenter) = world.indenter(sensor) {
+        optics.indentation_field(&|p, n| indenter.indentation_mm(p, n), &mut pressed);
+    }
+    let mut field = Vec::new();
+    merge_max(&terrain, &pressed, &mut field);
     let mut pixels = vec![0u8; optics.intrinsics().pixel_count()];
-    let contact = world.contacts()[sensor.index()];
-    let world_from_sensor = contact.world_from_sensor;
-    let indenter = world.indenter(sensor);
-    let touches_terrain = contact.max_indentation_mm > 0.0;
-    let field = |point: &Point3<f64>, normal: &Vector3<f64>| {
-        let terrain = if touches_terrain {
-            world.terrain_indentation_mm(&world_from_sensor, point)
-        } else {
-            0.0
-        };
-        let pressed = indenter.map_or(0.0, |indenter| indenter.indentation_mm(point, normal));
-        terrain.max(pressed)
-    };
-    let field_ref: crate::optics::IndentationField<'_> = &field;
-    let any_contact = touches_terrain || indenter.is_some();
-    optics.render(
-        any_contact.then_some(field_ref),
+    optics.render_field(
+        &field,
         noise_seed ^ ((sensor.index() as u64) << 40),
         &mut pixels,
     );

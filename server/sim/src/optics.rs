@@ -249,22 +249,39 @@ impl SensorOptics {
         noise_seed: u64,
         out: &mut [u8],
     ) {
+        let mut field = Vec::new();
+        if let Some(indentation_mm) = indentation_mm {
+            self.indentation_field(indentation_mm, &mut field);
+        }
+        self.render_field(&field, noise_seed, out);
+    }
+
+    /// Evaluates an indentation field over the dome's pixels, appending the indented ones as
+    /// (pixel index, depth mm) in increasing pixel order.
+    pub fn indentation_field(
+        &self,
+        indentation_mm: IndentationField<'_>,
+        out: &mut Vec<(u32, f32)>,
+    ) {
+        for pixel in &self.dome_pixels {
+            let depth_mm = indentation_mm(&pixel.point_sensor_mm, &pixel.normal_sensor);
+            if depth_mm > 0.0 {
+                out.push((pixel.index, depth_mm as f32));
+            }
+        }
+    }
+
+    /// Renders a frame from a sparse indentation field ((pixel index, depth mm), each pixel at
+    /// most once) into `out` (width * height bytes).
+    pub fn render_field(&self, field: &[(u32, f32)], noise_seed: u64, out: &mut [u8]) {
         let table = &self.noise.0;
         let mixed = (noise_seed as usize).wrapping_mul(0x9E37_79B9);
         out.copy_from_slice(&self.idle_frames[mixed % IDLE_FRAME_COUNT]);
         let start = mixed % NOISE_TABLE_LEN;
-        let Some(indentation_mm) = indentation_mm else {
-            return;
-        };
-        for pixel in &self.dome_pixels {
-            let depth_mm = indentation_mm(&pixel.point_sensor_mm, &pixel.normal_sensor);
-            if depth_mm <= 0.0 {
-                continue;
-            }
-            let index = pixel.index as usize;
+        for &(index, depth_mm) in field {
+            let index = index as usize;
             let noise = table[(start + index) % NOISE_TABLE_LEN] * self.noise_sigma[index];
-            let level =
-                f32::from(self.reference[index]) - self.params.intensity_drop(depth_mm as f32);
+            let level = f32::from(self.reference[index]) - self.params.intensity_drop(depth_mm);
             out[index] = (level + noise).round().clamp(0.0, 255.0) as u8;
         }
     }
