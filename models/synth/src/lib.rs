@@ -161,7 +161,11 @@ impl PinchMotion {
                     let (height, [gx, gy]) =
                         terrain.height_and_gradient(finger, i as f64, [xy.x, xy.y]);
                     let clearance = hand.dome_radius_m(finger) - self.target_depth_m[f];
-                    Point3::new(xy.x, xy.y, height + clearance * (1.0 + gx * gx + gy * gy).sqrt())
+                    Point3::new(
+                        xy.x,
+                        xy.y,
+                        height + clearance * (1.0 + gx * gx + gy * gy).sqrt(),
+                    )
                 })
             })
             .collect()
@@ -233,21 +237,20 @@ pub fn synthesize_with(
         motion,
         targets,
         weights,
-        options.extrapolate_warm_start,
         |problem, start, work| problem.solve(start, options, work),
         visit,
     );
 }
 
 /// The frame loop shared by the solvers: frame i's problem is anchored on frame i - 1's
-/// solution and starts from it (or from its linear extrapolation); `solve` must leave the
-/// FK of its answer in `work.pose`.
+/// solution and starts from it; `solve` must leave the FK of its answer in `work.pose()`.
+/// (Starting from the linear extrapolation of the last two frames was tried: it drifts
+/// along the loss's flat directions and lost the targets after ~35 frames.)
 pub(crate) fn run_frames(
     hand: &HandKinematics,
     motion: &PinchMotion,
     targets: &[[Point3<f64>; 4]],
     weights: &LossWeights,
-    extrapolate_warm_start: bool,
     mut solve: impl FnMut(&FrameProblem<'_>, FrameState, &mut Workspace) -> solve::FrameSolution,
     mut visit: impl FnMut(SynthFrame, &HandPose),
 ) {
@@ -260,7 +263,6 @@ pub(crate) fn run_frames(
         wrist_rotation: motion.initial_wrist_rotation,
         wrist_height_m: motion.initial_wrist_position_m.z,
     };
-    let mut older: Option<FrameState> = None;
     let mut work = Workspace::default();
     for frame_targets in targets {
         let problem = FrameProblem {
@@ -272,14 +274,9 @@ pub(crate) fn run_frames(
             previous_rotation: state.wrist_rotation,
             previous_height_m: state.wrist_height_m,
         };
-        let start = match older {
-            Some(older) if extrapolate_warm_start => state.extrapolated(&older),
-            _ => state,
-        };
-        let solution = solve(&problem, start, &mut work);
-        older = Some(state);
+        let solution = solve(&problem, state, &mut work);
         state = solution.state;
-        let pose = &work.pose;
+        let pose = work.pose();
         visit(
             SynthFrame {
                 q_rad: state.q_rad,

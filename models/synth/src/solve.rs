@@ -65,9 +65,6 @@ pub struct SolverOptions {
     /// Stop when a step would lower the loss (accepted, or predicted by the local quadratic
     /// model) by less than this fraction of it.
     pub relative_loss_tolerance: f64,
-    /// Start each frame from the previous one extrapolated linearly (`2 x[i-1] - x[i-2]`)
-    /// rather than from the previous one itself.
-    pub extrapolate_warm_start: bool,
 }
 
 impl SolverOptions {
@@ -79,7 +76,6 @@ impl SolverOptions {
             initial_damping: 1e-3,
             step_tolerance: 1e-12,
             relative_loss_tolerance: 1e-12,
-            extrapolate_warm_start: false,
         }
     }
 }
@@ -89,10 +85,9 @@ impl Default for SolverOptions {
     fn default() -> Self {
         Self {
             max_iterations: 30,
-            initial_damping: 1e-4,
+            initial_damping: 1e-6,
             step_tolerance: 1e-7,
             relative_loss_tolerance: 1e-4,
-            extrapolate_warm_start: true,
         }
     }
 }
@@ -116,18 +111,6 @@ impl FrameState {
             Translation3::new(wrist_xy_m[0], wrist_xy_m[1], self.wrist_height_m),
             self.wrist_rotation,
         )
-    }
-
-    /// `2 self - older` (joints, height; the rotation turned once more by older -> self):
-    /// the linear extrapolation used as a warm start.
-    pub(crate) fn extrapolated(&self, older: &FrameState) -> FrameState {
-        FrameState {
-            q_rad: std::array::from_fn(|k| 2.0 * self.q_rad[k] - older.q_rad[k]),
-            wrist_rotation: self.wrist_rotation
-                * older.wrist_rotation.inverse()
-                * self.wrist_rotation,
-            wrist_height_m: 2.0 * self.wrist_height_m - older.wrist_height_m,
-        }
     }
 }
 
@@ -161,11 +144,75 @@ pub(crate) struct FrameProblem<'a> {
 }
 
 /// Scratch space reused over frames and iterations: the pose of the current state and of
-/// the candidate being tried (swapped when the candidate is accepted).
+/// the candidate being tried (their roles swap when the candidate is accepted, so that no
+/// 2.5 kB pose is copied).
 #[derive(Default)]
 pub(crate) struct Workspace {
-    pub(crate) pose: HandPose,
-    candidate: HandPose,
+    poses: [HandPose; 2],
+    current: usize,
+}
+
+impl Workspace {
+    /// FK of the current state.
+    pub(crate) fn pose(&self) -> &HandPose {
+        &self.poses[self.current]
+    }
+
+    /// Where the FK of the current state is written.
+    pub(crate) fn pose_mut(&mut self) -> &mut HandPose {
+        &mut self.poses[self.current]
+    }
+
+    /// Where a candidate's FK is written.
+    fn candidate_mut(&mut self) -> &mut HandPose {
+        &mut self.poses[1 - self.current]
+    }
+
+    /// The candidate becomes the current state.
+    fn accept(&mut self) {
+        self.current = 1 - self.current;
+    }
+}
+
+/// Solves `a x = b` for a symmetric positive definite `a` by Cholesky (row-major scratch, so
+/// that the inner products run over contiguous memory); `None` if `a` is not positive
+/// definite. nalgebra's generic decomposition and triangular solves took ~1 us here.
+fn cholesky_solve(a: &Normal, b: &Gradient) -> Option<Gradient> {
+    const N: usize = VARIABLES;
+    let mut l = [[0.0f64; N]; N];
+    // Reciprocals of the diagonal: one division per row instead of one per entry.
+    let mut inverse_diagonal = [0.0f64; N];
+    for i in 0..N {
+        for j in 0..=i {
+            let (row_i, row_j) = (&l[i], &l[j]);
+            let dot: f64 = row_i[..j].iter().zip(&row_j[..j]).map(|(x, y)| x * y).sum();
+            let value = a[(i, j)] - dot;
+            if i == j {
+                if value.is_nan() || value <= 0.0 {
+                    return None;
+                }
+                let root = value.sqrt();
+                l[i][i] = root;
+                inverse_diagonal[i] = 1.0 / root;
+            } else {
+                l[i][j] = value * inverse_diagonal[j];
+            }
+        }
+    }
+    let mut y = [0.0f64; N];
+    for i in 0..N {
+        let dot: f64 = l[i][..i].iter().zip(&y[..i]).map(|(x, y)| x * y).sum();
+        y[i] = (b[i] - dot) * inverse_diagonal[i];
+    }
+    let mut x = Gradient::zeros();
+    for i in (0..N).rev() {
+        let mut value = y[i];
+        for k in i + 1..N {
+            value -= l[k][i] * x[k];
+        }
+        x[i] = value * inverse_diagonal[i];
+    }
+    Some(x)
 }
 
 /// How a frame's solve ended.
@@ -255,15 +302,16 @@ impl FrameProblem<'_> {
             let mut block = SMatrix::<f64, 3, 8>::zeros();
             for (c, &k) in chain.iter().enumerate() {
                 let lever = centre - pose.joint_origin_world_m[k];
-                block.set_column(c, &(pose.joint_axis_world[k].cross(&lever) * s.end_effector));
+                block.set_column(
+                    c,
+                    &(pose.joint_axis_world[k].cross(&lever) * s.end_effector),
+                );
             }
             // d(centre)/dw = w x (centre - wrist) for a world rotation vector w.
             let arm = (centre.coords - wrist_m) * s.end_effector;
-            block
-                .fixed_columns_mut::<3>(4)
-                .copy_from(&Matrix3::new(
-                    0.0, arm.z, -arm.y, -arm.z, 0.0, arm.x, arm.y, -arm.x, 0.0,
-                ));
+            block.fixed_columns_mut::<3>(4).copy_from(&Matrix3::new(
+                0.0, arm.z, -arm.y, -arm.z, 0.0, arm.x, arm.y, -arm.x, 0.0,
+            ));
             block[(2, 7)] = s.end_effector;
             let index = [
                 chain[0],
@@ -318,7 +366,7 @@ impl FrameProblem<'_> {
 
     /// Levenberg-Marquardt from `start`, joints kept inside their limits (projection plus an
     /// active set: a joint on a limit whose gradient pushes it outwards is held for the step).
-    /// On return `work.pose` is the FK of the returned state.
+    /// On return `work.pose()` is the FK of the returned state.
     pub(crate) fn solve(
         &self,
         start: FrameState,
@@ -330,13 +378,13 @@ impl FrameProblem<'_> {
         for (q, &(lower, upper)) in state.q_rad.iter_mut().zip(limits) {
             *q = q.clamp(lower, upper);
         }
-        let mut r = self.residual(&state, &mut work.pose);
+        let mut r = self.residual(&state, work.pose_mut());
         let mut cost = r.norm_squared();
         let mut damping = f64::NAN;
         let mut iterations = 0;
         'outer: while iterations < options.max_iterations {
             iterations += 1;
-            let (mut normal, mut gradient) = self.normal_equations(&state, &work.pose, &r);
+            let (mut normal, mut gradient) = self.normal_equations(&state, work.pose(), &r);
             if damping.is_nan() {
                 damping = options.initial_damping * normal.trace() / VARIABLES as f64;
             }
@@ -351,32 +399,37 @@ impl FrameProblem<'_> {
                 }
             }
             let cost_before = cost;
+            let mut first_try = true;
             loop {
-                if damping >= 1e12 {
+                if damping.is_nan() || damping >= 1e12 {
                     break 'outer;
                 }
                 let mut damped = normal;
                 for k in 0..VARIABLES {
                     damped[(k, k)] += damping;
                 }
-                let Some(cholesky) = damped.cholesky() else {
+                let Some(step) = cholesky_solve(&damped, &gradient) else {
                     damping *= 10.0;
                     continue;
                 };
-                let step = -cholesky.solve(&gradient);
+                let step = -step;
                 // Decrease the Gauss-Newton model predicts: -(2 g.s + s^T N s).
                 let predicted = -(2.0 * gradient.dot(&step) + (normal * step).dot(&step));
-                if step.amax() < options.step_tolerance
-                    || predicted < options.relative_loss_tolerance * cost_before
+                // A negligible predicted gain ends the frame only for the least-damped step:
+                // after a rejection the step is shrunk on purpose, not converged.
+                if first_try
+                    && (step.amax() < options.step_tolerance
+                        || predicted < options.relative_loss_tolerance * cost_before)
                 {
                     break 'outer;
                 }
+                first_try = false;
                 let candidate = apply_step(&state, &step, limits);
-                let candidate_r = self.residual(&candidate, &mut work.candidate);
+                let candidate_r = self.residual(&candidate, work.candidate_mut());
                 let candidate_cost = candidate_r.norm_squared();
                 if candidate_cost < cost {
                     state = candidate;
-                    std::mem::swap(&mut work.pose, &mut work.candidate);
+                    work.accept();
                     r = candidate_r;
                     cost = candidate_cost;
                     damping = (damping / 3.0).max(1e-12);
@@ -450,6 +503,19 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn cholesky_solve_matches_nalgebra() {
+        let m = SMatrix::<f64, VARIABLES, VARIABLES>::from_fn(|i, j| {
+            ((i * 7 + j * 3) % 11) as f64 - 5.0
+        });
+        let a = m.transpose() * m + Normal::identity() * 0.5;
+        let b = Gradient::from_fn(|i, _| (i as f64).sin());
+        let ours = cholesky_solve(&a, &b).unwrap();
+        let reference = a.cholesky().unwrap().solve(&b);
+        assert!((ours - reference).amax() < 1e-9 * reference.amax());
+        assert!(cholesky_solve(&(-a), &b).is_none());
     }
 
     /// The block-assembled normal equations equal J^T J and J^T r of the dense Jacobian built

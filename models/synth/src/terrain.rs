@@ -142,6 +142,7 @@ impl PinchFrame {
 /// known along its own path, and is locally level), and world surfaces h(x, y) (the
 /// evaluation cases), shared by the whole hand.
 #[derive(Debug, Clone, PartialEq)]
+#[allow(clippy::large_enum_variant)] // one per trajectory, never in a collection
 pub enum Terrain {
     /// Per finger ([`Finger::ALL`] order), height as a function of the frame index.
     Tracks([CubicSpline; 4]),
@@ -235,7 +236,59 @@ impl Terrain {
     }
 }
 
-fn surface_height_and_gradient(kind: TerrainKind, frame: &PinchFrame, xy: [f64; 2]) -> (f64, [f64; 2]) {
+/// The terrain at one frame, with the tracks' heights evaluated once (the filter asks for
+/// ~100 heights a frame).
+pub(crate) struct Ground<'a> {
+    terrain: &'a Terrain,
+    track_heights_m: [f64; 4],
+}
+
+impl Terrain {
+    /// The terrain at `frame`.
+    pub(crate) fn at_frame(&self, frame: f64) -> Ground<'_> {
+        let track_heights_m = match self {
+            Terrain::Tracks(splines) => std::array::from_fn(|f| splines[f].value(frame)),
+            Terrain::Surface { .. } => [0.0; 4],
+        };
+        Ground {
+            terrain: self,
+            track_heights_m,
+        }
+    }
+}
+
+impl Ground<'_> {
+    /// As [`Terrain::height_and_gradient`] at this frame.
+    pub(crate) fn height_and_gradient(&self, finger: Finger, xy_m: [f64; 2]) -> (f64, [f64; 2]) {
+        match self.terrain {
+            Terrain::Tracks(_) => (self.track_heights_m[finger.index()], [0.0, 0.0]),
+            Terrain::Surface { kind, frame } => surface_height_and_gradient(*kind, frame, xy_m),
+        }
+    }
+
+    /// As [`Terrain::height_m`] at this frame.
+    pub(crate) fn height_m(&self, finger: Finger, xy_m: [f64; 2]) -> f64 {
+        self.height_and_gradient(finger, xy_m).0
+    }
+
+    /// As [`Terrain::palm_height_m`] at this frame.
+    pub(crate) fn palm_height_m(&self, xy_m: [f64; 2]) -> f64 {
+        match self.terrain {
+            Terrain::Tracks(_) => self
+                .track_heights_m
+                .iter()
+                .copied()
+                .fold(f64::NEG_INFINITY, f64::max),
+            Terrain::Surface { kind, frame } => surface_height_and_gradient(*kind, frame, xy_m).0,
+        }
+    }
+}
+
+fn surface_height_and_gradient(
+    kind: TerrainKind,
+    frame: &PinchFrame,
+    xy: [f64; 2],
+) -> (f64, [f64; 2]) {
     let [ux, uy] = frame.towards_fingers;
     match kind {
         TerrainKind::RandomTracks | TerrainKind::Plane => (0.0, [0.0, 0.0]),
@@ -246,7 +299,11 @@ fn surface_height_and_gradient(kind: TerrainKind, frame: &PinchFrame, xy: [f64; 
             (t * frame.u_m(xy), [t * ux, t * uy])
         }
         TerrainKind::Book => {
-            let height = if frame.u_m(xy) >= 0.0 { BOOK_THICKNESS_M } else { 0.0 };
+            let height = if frame.u_m(xy) >= 0.0 {
+                BOOK_THICKNESS_M
+            } else {
+                0.0
+            };
             (height, [0.0, 0.0])
         }
         TerrainKind::Curved => {
@@ -359,7 +416,10 @@ mod surface_tests {
         };
         let book = Terrain::evaluation(TerrainKind::Book, frame);
         assert_eq!(book.height_m(Finger::Thumb, 0.0, [-0.01, 0.3]), 0.0);
-        assert_eq!(book.height_m(Finger::Index, 0.0, [0.01, -0.3]), BOOK_THICKNESS_M);
+        assert_eq!(
+            book.height_m(Finger::Index, 0.0, [0.01, -0.3]),
+            BOOK_THICKNESS_M
+        );
         let curved = Terrain::evaluation(TerrainKind::Curved, frame);
         for i in 0..400 {
             let xy = [-0.2 + 0.001 * i as f64, 0.05 - 0.0003 * i as f64];
