@@ -1,30 +1,21 @@
-//! CPU time of the calling thread, from Linux's `/proc/thread-self` (no unsafe code).
+//! CPU time of the calling thread and of the process (`clock_gettime`, nanosecond
+//! resolution; `/proc/.../schedstat` only advances at scheduler ticks).
 
-/// CPU time consumed by the calling thread so far, nanoseconds; `None` off Linux.
-///
-/// `schedstat` gives nanoseconds; `stat` (user + system clock ticks, assumed 100 Hz)
-/// is the fallback on kernels without schedstats.
+use nix::sys::time::TimeValLike;
+use nix::time::ClockId;
+
+fn clock_ns(clock: ClockId) -> Option<u64> {
+    clock.now().ok().map(|t| t.num_nanoseconds().max(0) as u64)
+}
+
+/// CPU time consumed by the calling thread so far, nanoseconds.
 pub fn thread_cpu_ns() -> Option<u64> {
-    if let Ok(text) = std::fs::read_to_string("/proc/thread-self/schedstat")
-        && let Some(ns) = text.split_whitespace().next().and_then(|v| v.parse().ok())
-    {
-        return Some(ns);
-    }
-    ticks_ns(&std::fs::read_to_string("/proc/thread-self/stat").ok()?)
+    clock_ns(ClockId::CLOCK_THREAD_CPUTIME_ID)
 }
 
-/// CPU time consumed by the whole process so far, nanoseconds; `None` off Linux.
+/// CPU time consumed by the whole process so far, nanoseconds.
 pub fn process_cpu_ns() -> Option<u64> {
-    ticks_ns(&std::fs::read_to_string("/proc/self/stat").ok()?)
-}
-
-fn ticks_ns(stat: &str) -> Option<u64> {
-    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
-    let rest = stat.rsplit_once(')')?.1;
-    let fields: Vec<&str> = rest.split_whitespace().collect();
-    let utime: u64 = fields.get(11)?.parse().ok()?;
-    let stime: u64 = fields.get(12)?.parse().ok()?;
-    Some((utime + stime) * 10_000_000)
+    clock_ns(ClockId::CLOCK_PROCESS_CPUTIME_ID)
 }
 
 #[cfg(test)]
@@ -32,15 +23,18 @@ mod tests {
     use super::*;
 
     #[test]
-    fn thread_cpu_time_grows_with_work() {
+    fn thread_cpu_time_counts_work_not_sleep() {
         let before = thread_cpu_ns().unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(50));
+        let slept = thread_cpu_ns().unwrap() - before;
         let mut x = 0u64;
-        for i in 0..50_000_000u64 {
+        for i in 0..20_000_000u64 {
             x = std::hint::black_box(x.wrapping_mul(31).wrapping_add(i));
         }
         std::hint::black_box(x);
-        let after = thread_cpu_ns().unwrap();
-        assert!(after > before, "{before} -> {after}");
-        assert!(process_cpu_ns().unwrap() > 0 || after - before < 20_000_000);
+        let worked = thread_cpu_ns().unwrap() - before - slept;
+        assert!(slept < 20_000_000, "sleeping used {slept} ns");
+        assert!(worked > 1_000_000, "20 M multiply-adds used {worked} ns");
+        assert!(process_cpu_ns().unwrap() >= worked);
     }
 }

@@ -1,11 +1,14 @@
 //! The recorder: non-blocking pushes into bounded queues, one writer thread per sensor and
-//! one for state and events, chunk files committed by fsync + rename.
+//! one for state and events, and one committer thread that makes finished chunk files
+//! durable (fsync + rename) so that a slow fsync never stalls PNG encoding.
 
 use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions, TryLockError};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError, sync_channel};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{
+    Receiver, RecvTimeoutError, Sender, SyncSender, TrySendError, channel, sync_channel,
+};
 use std::sync::{Arc, Mutex, PoisonError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -44,6 +47,9 @@ struct Counters {
     high_water: AtomicU64,
     cpu_ns: AtomicU64,
     capacity: AtomicU64,
+    /// Set when a chunk of the stream could not be committed: its writer stops, since a
+    /// later chunk would leave a gap in the stream's `index`.
+    failed: AtomicBool,
     error: Mutex<Option<String>>,
 }
 
@@ -79,6 +85,7 @@ impl Shared {
     }
 
     fn record_error(&self, stream: Stream, error: &RecorderError) {
+        self.counters(stream).failed.store(true, Ordering::Release);
         let text = error.to_string();
         *self
             .counters(stream)
@@ -240,7 +247,18 @@ struct ChunkWriter {
     start_lab_ns: u64,
     rows_per_group: usize,
     chunk_duration: Duration,
-    committed_this_session: u64,
+    committer: Sender<PendingCommit>,
+}
+
+/// A finished chunk file (footer written) waiting to be made durable and renamed.
+struct PendingCommit {
+    stream: Stream,
+    file: File,
+    temp: PathBuf,
+    target: PathBuf,
+    rows: u64,
+    /// The stream's committed rows once this file is in place.
+    committed_total: u64,
 }
 
 impl ChunkWriter {
@@ -312,9 +330,8 @@ impl ChunkWriter {
             .map(|open| open.opened + self.chunk_duration)
     }
 
-    /// Finishes the open chunk file: footer, fsync, rename. Returns the stream's committed
-    /// row total when a file was committed.
-    fn commit(&mut self, shared: &Shared) -> Result<(), RecorderError> {
+    /// Finishes the open chunk file (footer) and hands it to the committer thread.
+    fn commit(&mut self) -> Result<(), RecorderError> {
         self.flush_row_group()?;
         let Some(open) = self.open.take() else {
             return Ok(());
@@ -335,16 +352,20 @@ impl ChunkWriter {
             kv.insert(keys::FRAME_SIZE.to_owned(), format!("{w}x{h}"));
         }
         let file = open.sink.finish(&kv)?;
-        let bytes = file.metadata().map(|m| m.len()).unwrap_or(0);
-        fsutil::commit_file(file, &open.temp, &open.target)?;
         self.position.next_file += 1;
-        self.committed_this_session += open.rows;
-        let counters = shared.counters(self.stream);
-        counters
-            .written
-            .store(self.committed_this_session, Ordering::Relaxed);
-        counters.bytes.fetch_add(bytes, Ordering::Relaxed);
-        shared.record_commit(self.stream, self.position.next_index)
+        self.committer
+            .send(PendingCommit {
+                stream: self.stream,
+                file,
+                temp: open.temp,
+                target: open.target,
+                rows: open.rows,
+                committed_total: self.position.next_index,
+            })
+            .map_err(|_| RecorderError::Writer {
+                stream: self.stream.name(),
+                detail: "the committer thread is gone".to_owned(),
+            })
     }
 
     fn append_state(&mut self, sample: &StateSample) -> Result<(), RecorderError> {
@@ -483,7 +504,7 @@ fn push_pixel_stats(stats: &mut FeatureStats, pixels: &[u8]) {
 /// A writer thread's work: turn messages into rows of its chunk writers.
 trait StreamSink: Send + 'static {
     type Msg: Send + 'static;
-    fn handle(&mut self, msg: Self::Msg, shared: &Shared) -> Result<(), RecorderError>;
+    fn handle(&mut self, msg: Self::Msg) -> Result<(), RecorderError>;
     fn chunks(&mut self) -> Vec<&mut ChunkWriter>;
     /// Stream the message counts against.
     fn stream_of(msg: &Self::Msg) -> Stream;
@@ -498,7 +519,7 @@ struct NumericSink {
 
 impl StreamSink for NumericSink {
     type Msg = NumericMsg;
-    fn handle(&mut self, msg: NumericMsg, _shared: &Shared) -> Result<(), RecorderError> {
+    fn handle(&mut self, msg: NumericMsg) -> Result<(), RecorderError> {
         match msg {
             NumericMsg::State(sample) => match &mut self.state {
                 Some(writer) => writer.append_state(&sample),
@@ -534,7 +555,7 @@ struct FrameSink {
 
 impl StreamSink for FrameSink {
     type Msg = TactileFrame;
-    fn handle(&mut self, frame: TactileFrame, _shared: &Shared) -> Result<(), RecorderError> {
+    fn handle(&mut self, frame: TactileFrame) -> Result<(), RecorderError> {
         let mut png = Vec::with_capacity(frame.pixels.len() / 2);
         encode_grey_png(
             frame.width,
@@ -573,16 +594,20 @@ fn run_sink<S: StreamSink>(mut sink: S, rx: Receiver<S::Msg>, shared: Arc<Shared
                         .counters(stream)
                         .dequeued
                         .fetch_add(1, Ordering::Relaxed);
-                    sink.handle(msg, &shared).map_err(|e| (stream, e))?;
+                    sink.handle(msg).map_err(|e| (stream, e))?;
                 }
                 Err(RecvTimeoutError::Timeout) => {}
                 Err(RecvTimeoutError::Disconnected) => break,
             }
             let now = Instant::now();
             for chunk in sink.chunks() {
+                if shared.counters(chunk.stream).failed.load(Ordering::Acquire) {
+                    // The committer failed (error recorded): stop taking samples.
+                    return Ok(());
+                }
                 if chunk.deadline().is_some_and(|d| d <= now) {
                     let stream = chunk.stream;
-                    chunk.commit(&shared).map_err(|e| (stream, e))?;
+                    chunk.commit().map_err(|e| (stream, e))?;
                 }
             }
             if now.duration_since(last_cpu_update) > Duration::from_millis(250) {
@@ -596,15 +621,17 @@ fn run_sink<S: StreamSink>(mut sink: S, rx: Receiver<S::Msg>, shared: Arc<Shared
         }
         for chunk in sink.chunks() {
             let stream = chunk.stream;
-            chunk.commit(&shared).map_err(|e| (stream, e))?;
+            chunk.commit().map_err(|e| (stream, e))?;
         }
         Ok(())
     })();
     if let Err((stream, error)) = result {
         shared.record_error(stream, &error);
-        // Keep what can still be kept; the error is already reported.
+        // Keep what the other streams of this thread can still keep.
         for chunk in sink.chunks() {
-            let _ = chunk.commit(&shared);
+            if !shared.counters(chunk.stream).failed.load(Ordering::Acquire) {
+                let _ = chunk.commit();
+            }
         }
     }
     let used = cpu::thread_cpu_ns().unwrap_or(0).saturating_sub(cpu_start);
@@ -612,6 +639,33 @@ fn run_sink<S: StreamSink>(mut sink: S, rx: Receiver<S::Msg>, shared: Arc<Shared
         .counters(cpu_stream)
         .cpu_ns
         .store(used, Ordering::Relaxed);
+}
+
+/// Makes finished chunks durable in the order they were finished (per stream, that is
+/// `index` order, so the committed files of a stream never have a gap).
+fn run_committer(rx: Receiver<PendingCommit>, shared: Arc<Shared>) {
+    let mut written = [0u64; 6];
+    for pending in rx {
+        let stream = pending.stream;
+        let counters = shared.counters(stream);
+        if counters.failed.load(Ordering::Acquire) {
+            // Left as `*.tmp`, which nothing reads and resume removes.
+            continue;
+        }
+        let bytes = pending.file.metadata().map(|m| m.len()).unwrap_or(0);
+        let result =
+            fsutil::commit_file(pending.file, &pending.temp, &pending.target).and_then(|()| {
+                written[slot(stream)] += pending.rows;
+                counters
+                    .written
+                    .store(written[slot(stream)], Ordering::Relaxed);
+                counters.bytes.fetch_add(bytes, Ordering::Relaxed);
+                shared.record_commit(stream, pending.committed_total)
+            });
+        if let Err(error) = result {
+            shared.record_error(stream, &error);
+        }
+    }
 }
 
 /// Starts and resumes recordings.
@@ -698,6 +752,7 @@ pub struct RecorderHandle {
     frame_tx: [Option<SyncSender<TactileFrame>>; 4],
     shared: Arc<Shared>,
     threads: Vec<JoinHandle<()>>,
+    committer: Option<JoinHandle<()>>,
     lock: Option<WriterLock>,
     streams: StreamSelection,
 }
@@ -739,6 +794,14 @@ impl RecorderHandle {
             counters: Default::default(),
             earlier_dropped,
         });
+        let (commit_tx, commit_rx) = channel();
+        let committer = {
+            let shared = shared.clone();
+            std::thread::Builder::new()
+                .name("rec-commit".into())
+                .spawn(move || run_committer(commit_rx, shared))
+                .map_err(|source| RecorderError::io(dir, source))?
+        };
         let chunk_writer = |stream: Stream, rows_per_group: usize| {
             let on_disk = index.stream(stream);
             ChunkWriter {
@@ -756,7 +819,7 @@ impl RecorderHandle {
                 start_lab_ns: episode.start_lab_time_ns,
                 rows_per_group,
                 chunk_duration: Duration::from_secs_f64(config.chunk_duration_s.max(0.001)),
-                committed_this_session: 0,
+                committer: commit_tx.clone(),
             }
         };
         let mut threads = Vec::new();
@@ -811,12 +874,14 @@ impl RecorderHandle {
             );
             frame_tx[sensor.index()] = Some(tx);
         }
+        drop(commit_tx); // the writers hold the only senders: the committer ends after them
         Ok(Self {
             dir: dir.to_path_buf(),
             numeric_tx,
             frame_tx,
             shared,
             threads,
+            committer: Some(committer),
             lock: Some(lock),
             streams,
         })
@@ -936,7 +1001,12 @@ impl RecorderHandle {
     fn finish(&mut self, status: RecordingStatus) -> Result<RecordingSummary, RecorderError> {
         self.numeric_tx = None;
         self.frame_tx = Default::default();
-        for thread in self.threads.drain(..) {
+        let threads: Vec<JoinHandle<()>> = self
+            .threads
+            .drain(..)
+            .chain(self.committer.take())
+            .collect();
+        for thread in threads {
             if thread.join().is_err() {
                 let mut manifest = self
                     .shared
@@ -948,7 +1018,6 @@ impl RecorderHandle {
         }
         let stats = self.stats();
         let failed = stats.streams.values().find_map(|s| s.error.clone());
-        let index = RecordingIndex::scan(&self.dir)?;
         let mut manifest = self
             .shared
             .manifest
@@ -956,17 +1025,26 @@ impl RecorderHandle {
             .unwrap_or_else(PoisonError::into_inner)
             .clone();
         self.shared.fill_dropped(&mut manifest);
-        manifest.committed = index.counts();
-        manifest.status = if failed.is_some() || !manifest.errors.is_empty() {
-            RecordingStatus::Incomplete
-        } else {
-            status
-        };
-        meta::write_meta(&self.dir, &manifest, &index)?;
-        manifest.write(&self.dir)?;
+        let finalised = RecordingIndex::scan(&self.dir).and_then(|index| {
+            manifest.committed = index.counts();
+            manifest.status = if failed.is_some() || !manifest.errors.is_empty() {
+                RecordingStatus::Incomplete
+            } else {
+                status
+            };
+            meta::write_meta(&self.dir, &manifest, &index)
+        });
+        if let Err(error) = &finalised {
+            // Whatever is on disk stays as committed; say so and let a later open retry.
+            manifest.status = RecordingStatus::Incomplete;
+            manifest.errors.push(format!("finalising: {error}"));
+        }
+        let written = manifest.write(&self.dir);
         if let Some(lock) = self.lock.take() {
             lock.release();
         }
+        finalised?;
+        written?;
         if let Some(detail) = failed {
             return Err(RecorderError::Writer {
                 stream: stats

@@ -672,3 +672,41 @@ fn labels_round_trip_and_export_is_self_contained() {
         &["--expect-frames=thumb=8".into(), "--expect-states=8".into()],
     );
 }
+
+#[test]
+fn a_failing_writer_is_reported_and_leaves_an_incomplete_recording() {
+    let dir = test_dir("failing");
+    let mut m = meta("failing");
+    m.streams.sensors = vec![Finger::Ring];
+    let handle = Recorder::start_with(&dir, m, quick_config()).unwrap();
+    // A file where the ring's chunk folder must go: its first chunk cannot be created.
+    std::fs::create_dir_all(dir.join("images")).unwrap();
+    std::fs::write(dir.join("images/observation.images.ring"), b"in the way").unwrap();
+    assert!(handle.push_frame(&frame(Finger::Ring, 0)));
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while handle.stats().streams["ring"].error.is_none() {
+        assert!(Instant::now() < deadline, "writer error never reported");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    for tick in 0..5 {
+        assert!(handle.push_state(&state_sample(tick, state_time(tick))));
+    }
+    // The failed writer takes nothing more; the refusals are counted.
+    std::thread::sleep(Duration::from_millis(50));
+    assert!(!handle.push_frame(&frame(Finger::Ring, 1)));
+    let warning = handle.stats().warning().unwrap();
+    assert!(warning.contains("ring writer failed"), "{warning}");
+    std::fs::remove_file(dir.join("images/observation.images.ring")).unwrap();
+    match handle.stop() {
+        Err(RecorderError::Writer { stream, .. }) => assert_eq!(stream, "ring"),
+        other => panic!("expected a writer error, got {other:?}"),
+    }
+    let recording = Recording::open(&dir).unwrap();
+    assert_eq!(recording.status(), RecordingStatus::Incomplete);
+    assert_eq!(
+        recording.state_count(),
+        5,
+        "the other streams kept recording"
+    );
+    assert!(!recording.manifest().errors.is_empty());
+}
