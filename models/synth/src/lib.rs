@@ -46,6 +46,9 @@ use solve::{FrameProblem, Workspace};
 /// Frames of a synthesised motion.
 pub const FRAME_COUNT: usize = 100;
 
+/// Solves of frame 0, each anchored on the previous one's wrist (see [`synthesize`]).
+const FIRST_FRAME_PASSES: usize = 4;
+
 /// The nominal pinch: where the hand starts, and how the fingertips move over the table.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PinchMotion {
@@ -206,7 +209,9 @@ impl SynthFrame {
 }
 
 /// Synthesises the motion frame by frame (warm-started). Frame 0 starts from the motion's
-/// initial pose; its L_wrist anchor is that pose.
+/// initial pose and is solved a few times, its L_wrist anchor moved each time to the last
+/// solution (a settled start: there is no previous frame to stay close to); frame i > 0 is
+/// anchored on frame i - 1.
 pub fn synthesize(
     hand: &HandKinematics,
     motion: &PinchMotion,
@@ -264,18 +269,27 @@ pub(crate) fn run_frames(
         wrist_height_m: motion.initial_wrist_position_m.z,
     };
     let mut work = Workspace::default();
-    for frame_targets in targets {
-        let problem = FrameProblem {
-            hand,
-            weights,
-            wrist_xy_m: xy,
-            dome_targets_m: frame_targets,
-            initial_q_rad: &motion.initial_q_rad,
-            previous_rotation: state.wrist_rotation,
-            previous_height_m: state.wrist_height_m,
-        };
-        let solution = solve(&problem, state, &mut work);
-        state = solution.state;
+    for (i, frame_targets) in targets.iter().enumerate() {
+        // Frame 0 has no previous frame: anchoring its wrist on the nominal start pose would
+        // leave a transient over the next frames (up to 50 rad/s^2 of joint acceleration on
+        // the slope), so it is re-solved with the anchor on its own solution until it settles.
+        let passes = if i == 0 { FIRST_FRAME_PASSES } else { 1 };
+        let mut solution = None;
+        for _ in 0..passes {
+            let problem = FrameProblem {
+                hand,
+                weights,
+                wrist_xy_m: xy,
+                dome_targets_m: frame_targets,
+                initial_q_rad: &motion.initial_q_rad,
+                previous_rotation: state.wrist_rotation,
+                previous_height_m: state.wrist_height_m,
+            };
+            let solved = solve(&problem, state, &mut work);
+            state = solved.state;
+            solution = Some(solved);
+        }
+        let Some(solution) = solution else { continue };
         let pose = work.pose();
         visit(
             SynthFrame {

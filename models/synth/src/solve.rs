@@ -87,7 +87,7 @@ impl Default for SolverOptions {
             max_iterations: 30,
             initial_damping: 1e-6,
             step_tolerance: 1e-7,
-            relative_loss_tolerance: 1e-4,
+            relative_loss_tolerance: 1e-5,
         }
     }
 }
@@ -174,43 +174,96 @@ impl Workspace {
     }
 }
 
-/// Solves `a x = b` for a symmetric positive definite `a` by Cholesky (row-major scratch, so
-/// that the inner products run over contiguous memory); `None` if `a` is not positive
-/// definite. nalgebra's generic decomposition and triangular solves took ~1 us here.
-fn cholesky_solve(a: &Normal, b: &Gradient) -> Option<Gradient> {
-    const N: usize = VARIABLES;
-    let mut l = [[0.0f64; N]; N];
-    // Reciprocals of the diagonal: one division per row instead of one per entry.
-    let mut inverse_diagonal = [0.0f64; N];
-    for i in 0..N {
-        for j in 0..=i {
-            let (row_i, row_j) = (&l[i], &l[j]);
-            let dot: f64 = row_i[..j].iter().zip(&row_j[..j]).map(|(x, y)| x * y).sum();
-            let value = a[(i, j)] - dot;
-            if i == j {
-                if value.is_nan() || value <= 0.0 {
-                    return None;
+/// Cholesky factor `L` (`a = L L^T`) of a small symmetric positive definite matrix, stored
+/// row-major so that the inner products run over contiguous memory, with the reciprocals of
+/// its diagonal (one division per row).
+struct Cholesky<const N: usize> {
+    l: [[f64; N]; N],
+    inverse_diagonal: [f64; N],
+}
+
+impl<const N: usize> Cholesky<N> {
+    /// `None` if `a` is not (numerically) positive definite.
+    fn factor(a: &SMatrix<f64, N, N>) -> Option<Self> {
+        let mut l = [[0.0f64; N]; N];
+        let mut inverse_diagonal = [0.0f64; N];
+        for i in 0..N {
+            for j in 0..=i {
+                let dot: f64 = l[i][..j].iter().zip(&l[j][..j]).map(|(x, y)| x * y).sum();
+                let value = a[(i, j)] - dot;
+                if i == j {
+                    if value.is_nan() || value <= 0.0 {
+                        return None;
+                    }
+                    let root = value.sqrt();
+                    l[i][i] = root;
+                    inverse_diagonal[i] = 1.0 / root;
+                } else {
+                    l[i][j] = value * inverse_diagonal[j];
                 }
-                let root = value.sqrt();
-                l[i][i] = root;
-                inverse_diagonal[i] = 1.0 / root;
-            } else {
-                l[i][j] = value * inverse_diagonal[j];
             }
         }
+        Some(Self {
+            l,
+            inverse_diagonal,
+        })
     }
-    let mut y = [0.0f64; N];
-    for i in 0..N {
-        let dot: f64 = l[i][..i].iter().zip(&y[..i]).map(|(x, y)| x * y).sum();
-        y[i] = (b[i] - dot) * inverse_diagonal[i];
-    }
-    let mut x = Gradient::zeros();
-    for i in (0..N).rev() {
-        let mut value = y[i];
-        for k in i + 1..N {
-            value -= l[k][i] * x[k];
+
+    /// `a^-1 b`.
+    fn solve(&self, b: &SVector<f64, N>) -> SVector<f64, N> {
+        let mut y = [0.0f64; N];
+        for i in 0..N {
+            let dot: f64 = self.l[i][..i].iter().zip(&y[..i]).map(|(x, y)| x * y).sum();
+            y[i] = (b[i] - dot) * self.inverse_diagonal[i];
         }
-        x[i] = value * inverse_diagonal[i];
+        let mut x = SVector::<f64, N>::zeros();
+        for i in (0..N).rev() {
+            let mut value = y[i];
+            for k in i + 1..N {
+                value -= self.l[k][i] * x[k];
+            }
+            x[i] = value * self.inverse_diagonal[i];
+        }
+        x
+    }
+}
+
+/// Solves the (damped) normal equations `a x = b` through their block structure: the joints
+/// of different fingers are coupled only through the 4 wrist unknowns, so each finger's 4x4
+/// joint block is eliminated (Schur complement) and a 4x4 wrist system remains. About 5x
+/// fewer operations than a dense 20x20 Cholesky. `None` if `a` is not positive definite.
+fn block_solve(hand: &HandKinematics, a: &Normal, b: &Gradient) -> Option<Gradient> {
+    type Block = SMatrix<f64, 4, 4>;
+    type Part = SVector<f64, 4>;
+    let wrist = ROTATION_VARIABLE;
+    let mut schur: Block = a.fixed_view::<4, 4>(wrist, wrist).into_owned();
+    let mut reduced: Part = b.fixed_rows::<4>(wrist).into_owned();
+    let mut eliminated = [(Block::zeros(), Part::zeros()); 4];
+    for (finger, slot) in Finger::ALL.iter().zip(&mut eliminated) {
+        let chain = hand.chain(*finger);
+        let joints = Block::from_fn(|r, c| a[(chain[r], chain[c])]);
+        let coupling = Block::from_fn(|r, c| a[(chain[r], wrist + c)]);
+        let rhs = Part::from_fn(|r, _| b[chain[r]]);
+        let factor = Cholesky::factor(&joints)?;
+        let solved_coupling = Block::from_columns(&[
+            factor.solve(&coupling.column(0).into_owned()),
+            factor.solve(&coupling.column(1).into_owned()),
+            factor.solve(&coupling.column(2).into_owned()),
+            factor.solve(&coupling.column(3).into_owned()),
+        ]);
+        let solved_rhs = factor.solve(&rhs);
+        schur -= coupling.transpose() * solved_coupling;
+        reduced -= coupling.transpose() * solved_rhs;
+        *slot = (solved_coupling, solved_rhs);
+    }
+    let wrist_step = Cholesky::factor(&schur)?.solve(&reduced);
+    let mut x = Gradient::zeros();
+    x.fixed_rows_mut::<4>(wrist).copy_from(&wrist_step);
+    for (finger, (solved_coupling, solved_rhs)) in Finger::ALL.iter().zip(&eliminated) {
+        let joints_step = solved_rhs - solved_coupling * wrist_step;
+        for (r, &k) in hand.chain(*finger).iter().enumerate() {
+            x[k] = joints_step[r];
+        }
     }
     Some(x)
 }
@@ -408,7 +461,7 @@ impl FrameProblem<'_> {
                 for k in 0..VARIABLES {
                     damped[(k, k)] += damping;
                 }
-                let Some(step) = cholesky_solve(&damped, &gradient) else {
+                let Some(step) = block_solve(self.hand, &damped, &gradient) else {
                     damping *= 10.0;
                     continue;
                 };
@@ -506,20 +559,16 @@ mod tests {
     }
 
     #[test]
-    fn cholesky_solve_matches_nalgebra() {
-        let m = SMatrix::<f64, VARIABLES, VARIABLES>::from_fn(|i, j| {
-            ((i * 7 + j * 3) % 11) as f64 - 5.0
-        });
-        let a = m.transpose() * m + Normal::identity() * 0.5;
-        let b = Gradient::from_fn(|i, _| (i as f64).sin());
-        let ours = cholesky_solve(&a, &b).unwrap();
-        let reference = a.cholesky().unwrap().solve(&b);
-        assert!((ours - reference).amax() < 1e-9 * reference.amax());
-        assert!(cholesky_solve(&(-a), &b).is_none());
+    fn small_cholesky_solves() {
+        let small = SMatrix::<f64, 4, 4>::from_fn(|i, j| if i == j { 2.0 } else { 0.5 });
+        let v = SVector::<f64, 4>::new(1.0, -2.0, 0.5, 3.0);
+        let x = Cholesky::factor(&small).unwrap().solve(&v);
+        assert!((small * x - v).amax() < 1e-12);
+        assert!(Cholesky::factor(&(-small)).is_none());
     }
 
     /// The block-assembled normal equations equal J^T J and J^T r of the dense Jacobian built
-    /// from the kinematics crate's own dome Jacobians.
+    /// from the kinematics crate's own dome Jacobians, and the block solve a dense solve.
     #[test]
     fn block_normal_equations_match_the_dense_jacobian() {
         let hand = HandKinematics::pptac().unwrap();
@@ -573,5 +622,11 @@ mod tests {
         let dense_gradient = jac.transpose() * r;
         assert!((normal - dense_normal).amax() < 1e-9 * dense_normal.amax());
         assert!((gradient - dense_gradient).amax() < 1e-9 * dense_gradient.amax());
+        // The block (Schur complement) solve equals a dense Cholesky solve of the same system.
+        let damped = normal + Normal::identity() * 1e-3;
+        let ours = block_solve(&hand, &damped, &gradient).unwrap();
+        let reference = damped.cholesky().unwrap().solve(&gradient);
+        assert!((ours - reference).amax() < 1e-8 * reference.amax());
+        assert!(block_solve(&hand, &(-damped), &gradient).is_none());
     }
 }

@@ -1,10 +1,16 @@
-//! Synthesised pinch motions: targets reached, limits kept, little wrist motion.
+//! Synthesised pinch motions: targets reached on every terrain, limits kept, little wrist
+//! motion, smooth joints, the state's velocities consistent, LM better than gradient descent.
 #![allow(clippy::unwrap_used)] // test helpers unwrap like the tests themselves
 
 use pptac_devices::{Finger, JOINT_COUNT};
 use pptac_kinematics::HandKinematics;
+use pptac_state::{
+    DEFORMATION_DEPTH, JOINT_POSITION, JOINT_VELOCITY, STATE_DIM, WRIST_HEIGHT, WRIST_HEIGHT_RATE,
+};
 use pptac_synth::{
-    FRAME_COUNT, LossWeights, PinchMotion, SolverOptions, SynthFrame, Terrain, synthesize,
+    FRAME_COUNT, FRAME_PERIOD_S, LossWeights, PinchMotion, SgdOptions, SolverOptions, SynthFrame,
+    Terrain, TerrainKind, TerrainMix, TrajectoryMeta, TrajectoryOptions, TrajectorySpec,
+    synthesize, synthesize_sgd, synthesize_trajectory,
 };
 
 fn run(terrain: &Terrain) -> (HandKinematics, PinchMotion, Vec<SynthFrame>) {
@@ -133,4 +139,155 @@ fn joint_deviation_stays_moderate_with_the_default_weights() {
         .fold(0.0, f64::max);
     println!("largest joint deviation from the initial pose: {worst:.3} rad");
     assert!(worst < 1.0, "{worst}");
+}
+
+/// Synthesises dataset trajectory `index` on `kind` with the default options.
+fn trajectory(
+    hand: &HandKinematics,
+    motion: &PinchMotion,
+    kind: TerrainKind,
+    index: u64,
+) -> (TrajectoryMeta, Vec<[f32; STATE_DIM]>) {
+    let spec = TrajectorySpec::sample(
+        11,
+        index,
+        &TerrainMix::only(kind).weights(),
+        (0.0, 0.003),
+        motion.pinch_frame(hand),
+    );
+    assert_eq!(spec.terrain.kind(), kind);
+    let mut states = Vec::new();
+    let meta = synthesize_trajectory(
+        hand,
+        motion,
+        &spec,
+        &TrajectoryOptions::default(),
+        &mut states,
+    );
+    (meta, states)
+}
+
+fn column(states: &[[f32; STATE_DIM]], slice: &pptac_state::StateSlice, i: usize) -> Vec<f64> {
+    states
+        .iter()
+        .map(|s| f64::from(s[slice.offset + i]))
+        .collect()
+}
+
+#[test]
+fn evaluation_terrains_are_reached_and_pressed_to_the_target_depth() {
+    let hand = HandKinematics::pptac().unwrap();
+    let motion = PinchMotion::nominal(&hand);
+    for kind in TerrainKind::EVALUATION {
+        for index in 0..3 {
+            let (meta, states) = trajectory(&hand, &motion, kind, index);
+            println!(
+                "{}: worst dome error {:.4} mm, mean loss {:.4}, {:.1} it/frame, {:?}",
+                kind.name(),
+                meta.max_dome_error_m * 1e3,
+                meta.mean_loss,
+                meta.mean_iterations,
+                meta.rejection
+            );
+            let bound = if kind == TerrainKind::Plane {
+                0.5e-3
+            } else {
+                1e-3
+            };
+            assert!(
+                meta.max_dome_error_m < bound,
+                "{kind:?}: {}",
+                meta.max_dome_error_m
+            );
+            assert_eq!(meta.rejection, None, "{kind:?}");
+            assert_eq!(states.len(), FRAME_COUNT);
+            // d_tac in the state is the depth the solved dome reaches: the target, to the
+            // dome error (a target of 0 reads 0, as an untouched sensor would).
+            for f in 0..4 {
+                let target_mm = meta.target_depth_m[f] * 1e3;
+                for depth in column(&states, &DEFORMATION_DEPTH, f) {
+                    assert!(
+                        (depth - target_mm).abs() < 0.1,
+                        "{kind:?} finger {f}: {depth} vs {target_mm}"
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn random_terrains_are_reached_within_a_millimetre_and_kept() {
+    let hand = HandKinematics::pptac().unwrap();
+    let motion = PinchMotion::nominal(&hand);
+    let mut worst = 0.0f64;
+    for index in 0..20 {
+        let (meta, _) = trajectory(&hand, &motion, TerrainKind::RandomTracks, index);
+        assert!(meta.terrain_control_heights_m.is_some());
+        assert_eq!(meta.rejection, None);
+        worst = worst.max(meta.max_dome_error_m);
+    }
+    println!(
+        "worst dome error over 20 random terrains: {:.4} mm",
+        worst * 1e3
+    );
+    assert!(worst < 1e-3);
+}
+
+#[test]
+fn trajectories_are_smooth_and_velocities_match_the_positions() {
+    let hand = HandKinematics::pptac().unwrap();
+    let motion = PinchMotion::nominal(&hand);
+    let dt = FRAME_PERIOD_S;
+    let mut worst_acceleration = 0.0f64;
+    let cases = TerrainKind::EVALUATION
+        .iter()
+        .map(|&k| (k, 0))
+        .chain((0..20).map(|i| (TerrainKind::RandomTracks, i)));
+    for (kind, index) in cases {
+        let (_, states) = trajectory(&hand, &motion, kind, index);
+        for k in 0..16 {
+            let q = column(&states, &JOINT_POSITION, k);
+            let q_dot = column(&states, &JOINT_VELOCITY, k);
+            for i in 1..q.len() - 1 {
+                let acceleration = (q[i + 1] - 2.0 * q[i] + q[i - 1]) / (dt * dt);
+                worst_acceleration = worst_acceleration.max(acceleration.abs());
+                let central = (q[i + 1] - q[i - 1]) / (2.0 * dt);
+                assert!(
+                    (central - q_dot[i]).abs() < 1e-4,
+                    "{kind:?} joint {k} frame {i}"
+                );
+            }
+        }
+        let height = column(&states, &WRIST_HEIGHT, 0);
+        let height_rate = column(&states, &WRIST_HEIGHT_RATE, 0);
+        assert!(((height[51] - height[49]) / (2.0 * dt) - height_rate[50]).abs() < 1e-5);
+    }
+    // 20 rad/s^2 at 20 Hz: no joint changes its per-frame step by more than 0.05 rad.
+    println!("largest joint acceleration: {worst_acceleration:.2} rad/s^2");
+    assert!(worst_acceleration < 20.0, "{worst_acceleration}");
+}
+
+#[test]
+fn levenberg_marquardt_reaches_a_lower_loss_than_gradient_descent() {
+    let hand = HandKinematics::pptac().unwrap();
+    let motion = PinchMotion::nominal(&hand);
+    let weights = LossWeights::default();
+    let mean_loss = |frames: &[SynthFrame]| {
+        frames.iter().map(|f| f.loss.total()).sum::<f64>() / frames.len() as f64
+    };
+    for seed in [5, 6] {
+        let terrain = Terrain::random(seed);
+        let lm = synthesize(
+            &hand,
+            &motion,
+            &terrain,
+            &weights,
+            &SolverOptions::default(),
+        );
+        let sgd = synthesize_sgd(&hand, &motion, &terrain, &weights, &SgdOptions::default());
+        let (lm_loss, sgd_loss) = (mean_loss(&lm), mean_loss(&sgd));
+        println!("seed {seed}: LM {lm_loss:.5}, gradient descent {sgd_loss:.5}");
+        assert!(lm_loss <= sgd_loss, "{lm_loss} > {sgd_loss}");
+    }
 }
