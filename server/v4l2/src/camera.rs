@@ -22,7 +22,7 @@ use crate::format::{ChosenFormat, FormatRequest};
 /// device = "UC621A"        # USB serial, camera name, or a path such as /dev/video2
 /// fps = 120
 /// ```
-#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct V4l2CameraConfig {
     /// The camera: a device path (`/dev/video2`, `/dev/v4l/by-id/...`), or the USB serial

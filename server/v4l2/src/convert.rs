@@ -57,7 +57,7 @@ pub fn to_grey(
         }),
         PixelFormat::Yuyv => pick_rows(format, data, width, height, stride, 2, |row, out| {
             // Y0 U Y1 V: the grey level of every pixel is its Y byte, at even offsets.
-            out.extend(row.iter().step_by(2))
+            out.extend(row.chunks_exact(2).map(|pair| pair[0]))
         }),
         PixelFormat::Mjpeg => grey_from_jpeg(data, width, height),
     }
@@ -100,17 +100,25 @@ fn pick_rows(
 }
 
 fn grey_from_jpeg(data: &[u8], width: u32, height: u32) -> Result<Vec<u8>, ConvertError> {
-    let decoded = image::load_from_memory_with_format(data, image::ImageFormat::Jpeg)
+    use zune_jpeg::zune_core::bytestream::ZCursor;
+    use zune_jpeg::zune_core::colorspace::ColorSpace;
+    use zune_jpeg::zune_core::options::DecoderOptions;
+    // Luma straight out of the decoder: no colour conversion of the chroma planes.
+    let options = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::Luma);
+    let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(data), options);
+    let grey = decoder
+        .decode()
         .map_err(|error| ConvertError::Jpeg(error.to_string()))?;
-    if (decoded.width(), decoded.height()) != (width, height) {
+    let (got_width, got_height) = decoder.dimensions().unwrap_or((0, 0));
+    if (got_width, got_height) != (width as usize, height as usize) {
         return Err(ConvertError::WrongSize {
-            got_width: decoded.width(),
-            got_height: decoded.height(),
+            got_width: got_width as u32,
+            got_height: got_height as u32,
             width,
             height,
         });
     }
-    Ok(decoded.into_luma8().into_raw())
+    Ok(grey)
 }
 
 #[cfg(test)]
@@ -190,9 +198,9 @@ mod tests {
             .encode_image(&rgb)
             .unwrap();
         let grey = to_grey(PixelFormat::Mjpeg, &jpeg, 16, 16, 0).unwrap();
-        // Rec. 709 luma of (200, 100, 50) is 118.
+        // The JPEG's own Y: Rec. 601 luma of (200, 100, 50) is 124.
         assert!(
-            grey.iter().all(|&g| g.abs_diff(118) <= 4),
+            grey.iter().all(|&g| g.abs_diff(124) <= 3),
             "{:?}",
             &grey[..4]
         );

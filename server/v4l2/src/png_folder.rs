@@ -20,7 +20,7 @@ use crate::V4l2Error;
 /// fps = 30
 /// looping = true
 /// ```
-#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PngFolderConfig {
     /// Folder of 8-bit grey PNGs, replayed in file-name order.
