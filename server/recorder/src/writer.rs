@@ -176,6 +176,20 @@ pub struct RecordingSummary {
     pub stats: RecorderStats,
 }
 
+/// What goes through a writer's queue: a sample, or the start of a new episode (sent to
+/// every queue, so that each stream switches after the samples pushed before it).
+enum Msg<T> {
+    Sample(T),
+    Episode(EpisodeStart),
+}
+
+#[derive(Debug, Clone, Copy)]
+struct EpisodeStart {
+    episode: u64,
+    task_index: i64,
+    start_lab_ns: u64,
+}
+
 enum NumericMsg {
     State(Box<StateSample>),
     Event(Event),
@@ -321,6 +335,16 @@ impl ChunkWriter {
         }
         open.sink.write_row_group(&self.buffer)?;
         self.buffer.clear();
+        Ok(())
+    }
+
+    /// Commits the open chunk (a file holds one episode) and continues with `start`.
+    fn begin_episode(&mut self, start: EpisodeStart) -> Result<(), RecorderError> {
+        self.commit()?;
+        self.episode = start.episode;
+        self.task_index = start.task_index;
+        self.start_lab_ns = start.start_lab_ns;
+        self.frame_index = 0;
         Ok(())
     }
 
@@ -577,7 +601,7 @@ impl StreamSink for FrameSink {
     }
 }
 
-fn run_sink<S: StreamSink>(mut sink: S, rx: Receiver<S::Msg>, shared: Arc<Shared>) {
+fn run_sink<S: StreamSink>(mut sink: S, rx: Receiver<Msg<S::Msg>>, shared: Arc<Shared>) {
     let cpu_start = cpu::thread_cpu_ns().unwrap_or(0);
     let cpu_stream = sink.cpu_stream();
     let mut last_cpu_update = Instant::now();
@@ -588,13 +612,19 @@ fn run_sink<S: StreamSink>(mut sink: S, rx: Receiver<S::Msg>, shared: Arc<Shared
                 .map(|d| d.saturating_duration_since(Instant::now()))
                 .unwrap_or(Duration::from_millis(500));
             match rx.recv_timeout(timeout) {
-                Ok(msg) => {
+                Ok(Msg::Sample(msg)) => {
                     let stream = S::stream_of(&msg);
                     shared
                         .counters(stream)
                         .dequeued
                         .fetch_add(1, Ordering::Relaxed);
                     sink.handle(msg).map_err(|e| (stream, e))?;
+                }
+                Ok(Msg::Episode(start)) => {
+                    for chunk in sink.chunks() {
+                        let stream = chunk.stream;
+                        chunk.begin_episode(start).map_err(|e| (stream, e))?;
+                    }
                 }
                 Err(RecvTimeoutError::Timeout) => {}
                 Err(RecvTimeoutError::Disconnected) => break,
@@ -748,8 +778,10 @@ impl Recorder {
 /// `incomplete` (resumable).
 pub struct RecorderHandle {
     dir: PathBuf,
-    numeric_tx: Option<SyncSender<NumericMsg>>,
-    frame_tx: [Option<SyncSender<TactileFrame>>; 4],
+    numeric_tx: Option<SyncSender<Msg<NumericMsg>>>,
+    frame_tx: [Option<SyncSender<Msg<TactileFrame>>>; 4],
+    /// Serialises `new_episode` calls, so that every queue sees their markers in one order.
+    episode_lock: Mutex<()>,
     shared: Arc<Shared>,
     threads: Vec<JoinHandle<()>>,
     committer: Option<JoinHandle<()>>,
@@ -850,7 +882,7 @@ impl RecorderHandle {
             );
             numeric_tx = Some(tx);
         }
-        let mut frame_tx: [Option<SyncSender<TactileFrame>>; 4] = Default::default();
+        let mut frame_tx: [Option<SyncSender<Msg<TactileFrame>>>; 4] = Default::default();
         for sensor in Finger::ALL {
             if !streams.has_sensor(sensor) {
                 continue;
@@ -882,6 +914,7 @@ impl RecorderHandle {
             shared,
             threads,
             committer: Some(committer),
+            episode_lock: Mutex::new(()),
             lock: Some(lock),
             streams,
         })
@@ -897,9 +930,9 @@ impl RecorderHandle {
         &self.streams
     }
 
-    fn offer<T>(&self, stream: Stream, tx: &SyncSender<T>, msg: T) -> bool {
+    fn offer<T>(&self, stream: Stream, tx: &SyncSender<Msg<T>>, msg: T) -> bool {
         let counters = self.shared.counters(stream);
-        match tx.try_send(msg) {
+        match tx.try_send(Msg::Sample(msg)) {
             Ok(()) => {
                 let queued = counters.queued.fetch_add(1, Ordering::Relaxed) + 1;
                 let depth = queued.saturating_sub(counters.dequeued.load(Ordering::Relaxed));
@@ -949,6 +982,51 @@ impl RecorderHandle {
             ),
             _ => false,
         }
+    }
+
+    /// Starts a new episode (LeRobot's unit: one trial) in the running recording and
+    /// returns its `episode_index`. Samples pushed before this call belong to the previous
+    /// episode, samples pushed after it to the new one; every stream commits its current
+    /// chunk. Unlike the pushes this may wait, until each queue has room for the marker
+    /// (at most the time a writer needs for one sample).
+    pub fn new_episode(
+        &self,
+        task: &str,
+        started_at_iso: &str,
+        start_time: LabTime,
+    ) -> Result<u64, RecorderError> {
+        let _serial = self
+            .episode_lock
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner);
+        let start = {
+            let mut manifest = self
+                .shared
+                .manifest
+                .lock()
+                .unwrap_or_else(PoisonError::into_inner);
+            let episode = manifest.episodes.len() as u64;
+            manifest.episodes.push(EpisodeMeta {
+                episode_index: episode,
+                task: task.to_owned(),
+                started_at_iso: started_at_iso.to_owned(),
+                start_lab_time_ns: start_time.0,
+            });
+            manifest.write(&self.dir)?;
+            EpisodeStart {
+                episode,
+                task_index: manifest.task_index(task) as i64,
+                start_lab_ns: start_time.0,
+            }
+        };
+        // A writer that has failed has dropped its queue; its error is already reported.
+        if let Some(tx) = &self.numeric_tx {
+            let _ = tx.send(Msg::Episode(start));
+        }
+        for tx in self.frame_tx.iter().flatten() {
+            let _ = tx.send(Msg::Episode(start));
+        }
+        Ok(start.episode)
     }
 
     /// Queue and writer figures of this session, per recorded stream.

@@ -710,3 +710,61 @@ fn a_failing_writer_is_reported_and_leaves_an_incomplete_recording() {
     );
     assert!(!recording.manifest().errors.is_empty());
 }
+
+#[test]
+fn new_episode_splits_every_stream_at_the_call() {
+    let dir = test_dir("episodes");
+    let handle = Recorder::start_with(&dir, meta("episodes"), quick_config()).unwrap();
+    for k in 0..6 {
+        handle.push_frame(&frame(Finger::Thumb, k));
+        handle.push_state(&state_sample(k, state_time(k)));
+    }
+    handle.push_event(state_time(5), "phase", "lift");
+    let second_start = LabTime(90_000_000_000);
+    let at = |k: u64| LabTime(second_start.0 + k * 8_333_333);
+    assert_eq!(
+        handle
+            .new_episode("lift the sheet", "2026-12-13T16:10:00Z", second_start)
+            .unwrap(),
+        1
+    );
+    for k in 0..4 {
+        handle.push_frame(&dome_frame(Finger::Thumb, 100 + k, at(k), WIDTH, HEIGHT, 3));
+        handle.push_state(&state_sample(100 + k, at(k)));
+    }
+    handle.stop().unwrap();
+
+    let recording = Recording::open(&dir).unwrap();
+    let episodes = recording.episodes();
+    assert_eq!(episodes.len(), 2);
+    assert_eq!(
+        (episodes[0].state_from_index, episodes[0].state_rows),
+        (0, 6)
+    );
+    assert_eq!(
+        (episodes[1].state_from_index, episodes[1].state_rows),
+        (6, 4)
+    );
+    assert_eq!(episodes[0].frames[&Finger::Thumb], (0, 6));
+    assert_eq!(episodes[1].frames[&Finger::Thumb], (6, 4));
+    assert_eq!((episodes[0].events, episodes[1].events), (1, 0));
+    assert_eq!(recording.frame(Finger::Thumb, 6).unwrap().sequence, 100);
+    assert_eq!(
+        recording.manifest().tasks(),
+        vec!["pinch a sheet", "lift the sheet"]
+    );
+
+    // Replaying the second episode schedules its frames from its own start.
+    let clock = Arc::new(LabClock::stepped());
+    let camera = ReplayCamera::new(&recording, Finger::Thumb, 1, clock, LabTime(1_000)).unwrap();
+    assert_eq!(camera.frame_count(), 4);
+    assert_eq!(camera.scheduled_at(1), Some(LabTime(1_000 + 8_333_333)));
+    python_check(
+        &dir,
+        &[
+            "--expect-episodes=2".into(),
+            "--expect-states=10".into(),
+            "--expect-frames=thumb=10".into(),
+        ],
+    );
+}
