@@ -143,10 +143,17 @@ impl CamerasConfig {
 pub enum CameraConfig {
     /// The simulated R-Tac camera.
     Sim {},
-    /// A V4L2 camera.
+    /// An R-Tac camera over V4L2; its settings in `[cameras.<sensor>.v4l2]`.
     V4l2 {
-        /// Device path (`/dev/video0`) or the camera's name or serial.
-        device: String,
+        /// Device path or the camera's name or serial, frame rate, size.
+        #[schema(value_type = Object)]
+        v4l2: pptac_v4l2::V4l2CameraConfig,
+    },
+    /// Recorded 8-bit grey PNGs replayed at a rate; settings in `[cameras.<sensor>.png_folder]`.
+    PngFolder {
+        /// Folder, rate, looping.
+        #[schema(value_type = Object)]
+        png_folder: pptac_v4l2::PngFolderConfig,
     },
 }
 
@@ -315,6 +322,7 @@ mod tests {
             address = "172.16.0.2"
             [cameras.index]
             backend = "v4l2"
+            [cameras.index.v4l2]
             device = "/dev/video2"
             [sim.terrain]
             kind = "book"
@@ -325,12 +333,10 @@ mod tests {
         };
         assert_eq!(dynamixel.port, "/dev/ttyUSB0");
         assert_eq!(dynamixel.baud, 4_000_000);
-        assert_eq!(
-            config.cameras.index,
-            CameraConfig::V4l2 {
-                device: "/dev/video2".into()
-            }
-        );
+        let CameraConfig::V4l2 { v4l2 } = &config.cameras.index else {
+            panic!("{:?}", config.cameras.index)
+        };
+        assert_eq!(v4l2.device, "/dev/video2");
         assert_eq!(config.cameras.thumb, CameraConfig::Sim {});
         assert!(!config.all_simulated());
     }

@@ -95,11 +95,22 @@ pub fn build(config: &LabConfig) -> anyhow::Result<Lab> {
                 sensor_models.push(Some(model));
                 cameras.push(Box::new(sim.camera(finger)));
             }
-            CameraConfig::V4l2 { device } => {
-                // Real cameras will start on the R-Tac's published intrinsics and the default
-                // depth table until calibrated.
-                let _default = (rtac_intrinsics(), DepthTable::default_rtac());
-                bail!("camera {finger}: the v4l2 backend ({device}) is not part of this build yet")
+            CameraConfig::V4l2 { v4l2 } => {
+                let camera = pptac_v4l2::V4l2Camera::open(finger, v4l2, clock.clone())
+                    .with_context(|| format!("camera {finger}: cannot open {}", v4l2.device))?;
+                cameras.push(Box::new(camera));
+                sensor_models.push(Some(real_default_model(finger)?));
+            }
+            CameraConfig::PngFolder { png_folder } => {
+                let camera = pptac_v4l2::PngFolderCamera::open(finger, png_folder, clock.clone())
+                    .with_context(|| {
+                    format!(
+                        "camera {finger}: cannot replay {}",
+                        png_folder.folder.display()
+                    )
+                })?;
+                cameras.push(Box::new(camera));
+                sensor_models.push(Some(real_default_model(finger)?));
             }
         }
     }
@@ -114,4 +125,15 @@ pub fn build(config: &LabConfig) -> anyhow::Result<Lab> {
         clock,
         sim,
     })
+}
+
+/// The model of a real R-Tac before calibration: the published intrinsics of the R-Tac camera,
+/// the nominal pose and the default depth table.
+fn real_default_model(finger: Finger) -> anyhow::Result<SensorModel> {
+    SensorModel::default_rtac(
+        &rtac_intrinsics(),
+        &DepthTable::default_rtac(),
+        DEFAULT_FORCE_N_PER_MM,
+    )
+    .with_context(|| format!("camera {finger}: default sensor model"))
 }
