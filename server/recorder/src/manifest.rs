@@ -65,7 +65,7 @@ impl Default for RecorderConfig {
     }
 }
 
-/// One episode: a start or a resume of the recording.
+/// One episode: started by `Recorder::start`, `RecorderHandle::new_episode` or `Recorder::resume`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeMeta {
     /// Episode number, from 0.

@@ -768,3 +768,12 @@ fn new_episode_splits_every_stream_at_the_call() {
         ],
     );
 }
+
+#[test]
+fn handles_and_recordings_can_be_shared_between_threads() {
+    fn shared<T: Send + Sync>() {}
+    shared::<pptac_recorder::RecorderHandle>();
+    shared::<Recording>();
+    fn sent<T: Send>() {}
+    sent::<ReplayCamera>();
+}
