@@ -58,7 +58,10 @@ fn state_time(tick: u64) -> LabTime {
 /// Runs `scripts/check_dataset.py` with `$PPTAC_PYTHON`, or says loudly that it did not.
 fn python_check(dir: &Path, args: &[String]) {
     let Ok(python) = std::env::var("PPTAC_PYTHON") else {
-        eprintln!(
+        // Straight to stderr: the test harness captures `eprintln!` of passing tests.
+        use std::io::Write;
+        let _ = writeln!(
+            std::io::stderr(),
             "\n!!!!!!!! PPTAC_PYTHON is not set: the pyarrow check of {} DID NOT RUN !!!!!!!!\n\
              !!!!!!!! set PPTAC_PYTHON=/root/.cache/pptac-venv-rec/bin/python (pip install -r server/recorder/scripts/requirements.txt) !!!!!!!!\n",
             dir.display()
