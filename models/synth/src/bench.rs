@@ -8,10 +8,10 @@ use std::time::Instant;
 use pptac_kinematics::HandKinematics;
 use rayon::prelude::*;
 
+use crate::solve::{FrameProblem, FrameSolution, FrameState, Workspace};
 use crate::{
-    LossWeights, PinchMotion, SgdOptions, SolverOptions, SynthError, SynthFrame, Terrain,
-    TerrainMix, TrajectoryMeta, TrajectoryOptions, TrajectorySpec, synthesize, synthesize_sgd,
-    synthesize_trajectory,
+    LossWeights, PinchMotion, SgdOptions, SolverOptions, SynthError, Terrain, TerrainMix,
+    TrajectoryMeta, TrajectoryOptions, TrajectorySpec, synthesize_trajectory,
 };
 
 /// What the benchmark runs.
@@ -23,7 +23,8 @@ pub struct BenchConfig {
     pub threads: Option<usize>,
     /// Dataset seed of the throughput run.
     pub seed: u64,
-    /// Random terrains of the solver comparison (each solved by every solver).
+    /// Random terrains of the solver comparison (their 99 frame problems after the first,
+    /// anchored on the LM trajectory, solved by every solver).
     pub comparison_terrains: u64,
     /// The gradient-descent baseline; compared at `iterations` and 10x that.
     pub sgd: SgdOptions,
@@ -41,14 +42,14 @@ impl Default for BenchConfig {
     }
 }
 
-/// One solver's figures over the comparison terrains.
+/// One solver's figures over the comparison's frame problems.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SolverFigures {
     /// Which solver and settings.
     pub name: String,
-    /// Mean wall time of one 100-frame motion, milliseconds (one thread).
+    /// Wall time per frame problem x 100 frames, milliseconds (one thread).
     pub ms_per_trajectory: f64,
-    /// Mean over all frames of the per-frame loss.
+    /// Mean over the frame problems of the loss reached.
     pub mean_loss: f64,
     /// Worst dome-centre error over all frames, millimetres.
     pub max_dome_error_mm: f64,
@@ -86,39 +87,90 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[(((sorted.len() - 1) as f64) * p).round() as usize]
 }
 
-fn figures(name: String, runs: &[(f64, Vec<SynthFrame>)]) -> SolverFigures {
-    let frames: Vec<&SynthFrame> = runs.iter().flat_map(|(_, f)| f).collect();
-    let n = frames.len().max(1) as f64;
-    SolverFigures {
-        name,
-        ms_per_trajectory: runs.iter().map(|(t, _)| t).sum::<f64>() * 1e3
-            / runs.len().max(1) as f64,
-        mean_loss: frames.iter().map(|f| f.loss.total()).sum::<f64>() / n,
-        max_dome_error_mm: frames
-            .iter()
-            .map(|f| f.max_dome_error_m())
-            .fold(0.0, f64::max)
-            * 1e3,
-        mean_iterations: frames.iter().map(|f| f.iterations).sum::<usize>() as f64 / n,
+/// One frame problem of a reference trajectory: its targets and the state it starts from
+/// and is anchored on (the reference's previous frame).
+struct FrameCase {
+    targets: [nalgebra::Point3<f64>; 4],
+    previous: FrameState,
+}
+
+/// Every solver on the same frame problems: frames 1..99 of each terrain's LM trajectory,
+/// each anchored on and started from the LM solution of the frame before. (Comparing whole
+/// trajectories would not compare like with like: each frame's loss is measured from the
+/// previous frame, which differs between solvers.)
+pub(crate) fn compare_solvers(
+    hand: &HandKinematics,
+    nominal: &PinchMotion,
+    terrains: &[Terrain],
+    weights: &LossWeights,
+    sgd: &SgdOptions,
+) -> Vec<SolverFigures> {
+    let xy = [
+        nominal.initial_wrist_position_m.x,
+        nominal.initial_wrist_position_m.y,
+    ];
+    let mut cases = Vec::new();
+    for terrain in terrains {
+        let targets = nominal.dome_targets(hand, terrain);
+        let mut previous: Option<FrameState> = None;
+        crate::synthesize_with(
+            hand,
+            nominal,
+            &targets,
+            weights,
+            &SolverOptions::default(),
+            |frame, _| {
+                let state = FrameState {
+                    q_rad: frame.q_rad,
+                    wrist_rotation: frame.world_from_wrist.rotation,
+                    wrist_height_m: frame.wrist_height_m,
+                };
+                if let Some(previous) = previous {
+                    cases.push(FrameCase {
+                        targets: frame.dome_target_world_m,
+                        previous,
+                    });
+                }
+                previous = Some(state);
+            },
+        );
     }
-}
-
-fn timed(mut run: impl FnMut() -> Vec<SynthFrame>) -> (f64, Vec<SynthFrame>) {
-    let start = Instant::now();
-    let frames = run();
-    (start.elapsed().as_secs_f64(), frames)
-}
-
-/// Runs the benchmark (a few seconds with the defaults on two cores).
-pub fn bench(config: &BenchConfig) -> Result<BenchReport, SynthError> {
-    let hand = HandKinematics::pptac()?;
-    let nominal = PinchMotion::nominal(&hand);
-    let weights = LossWeights::default();
-
-    let mut solvers = Vec::new();
-    let terrains: Vec<Terrain> = (0..config.comparison_terrains)
-        .map(|seed| Terrain::random(1000 + seed))
-        .collect();
+    let frames_per_trajectory = nominal.frame_count as f64;
+    let run =
+        |name: String,
+         solve: &dyn Fn(&FrameProblem<'_>, FrameState, &mut Workspace) -> FrameSolution| {
+            let mut work = Workspace::default();
+            let (mut loss, mut worst, mut iterations) = (0.0, 0.0f64, 0);
+            let start = Instant::now();
+            for case in &cases {
+                let problem = FrameProblem {
+                    hand,
+                    weights,
+                    wrist_xy_m: xy,
+                    dome_targets_m: &case.targets,
+                    initial_q_rad: &nominal.initial_q_rad,
+                    previous_rotation: case.previous.wrist_rotation,
+                    previous_height_m: case.previous.wrist_height_m,
+                };
+                let solution = solve(&problem, case.previous, &mut work);
+                loss += solution.loss.total();
+                iterations += solution.iterations;
+                let pose = work.pose();
+                for (c, t) in pose.dome_centre_world_m.iter().zip(&case.targets) {
+                    worst = worst.max((c - t).norm());
+                }
+            }
+            let seconds = start.elapsed().as_secs_f64();
+            let n = cases.len().max(1) as f64;
+            SolverFigures {
+                name,
+                ms_per_trajectory: seconds * 1e3 / n * frames_per_trajectory,
+                mean_loss: loss / n,
+                max_dome_error_mm: worst * 1e3,
+                mean_iterations: iterations as f64 / n,
+            }
+        };
+    let mut figures = Vec::new();
     for (name, options) in [
         (
             "Levenberg-Marquardt (dataset settings)",
@@ -129,29 +181,34 @@ pub fn bench(config: &BenchConfig) -> Result<BenchReport, SynthError> {
             SolverOptions::converged(),
         ),
     ] {
-        let runs: Vec<_> = terrains
-            .iter()
-            .map(|t| timed(|| synthesize(&hand, &nominal, t, &weights, &options)))
-            .collect();
-        solvers.push(figures(name.to_owned(), &runs));
+        figures.push(run(name.to_owned(), &|p, s, w| p.solve(s, &options, w)));
     }
     for scale in [1, 10] {
-        let sgd = SgdOptions {
-            iterations: config.sgd.iterations * scale,
-            ..config.sgd
+        let options = SgdOptions {
+            iterations: sgd.iterations * scale,
+            ..*sgd
         };
-        let runs: Vec<_> = terrains
-            .iter()
-            .map(|t| timed(|| synthesize_sgd(&hand, &nominal, t, &weights, &sgd)))
-            .collect();
-        solvers.push(figures(
+        figures.push(run(
             format!(
-                "gradient descent (lr {:e}, momentum {}, {} iterations/frame)",
-                sgd.learning_rate, sgd.momentum, sgd.iterations
+                "gradient descent (lr {:e}, momentum {}, {} it/frame)",
+                options.learning_rate, options.momentum, options.iterations
             ),
-            &runs,
+            &|p, s, w| p.solve_sgd(s, &options, w),
         ));
     }
+    figures
+}
+
+/// Runs the benchmark (a few seconds with the defaults on two cores).
+pub fn bench(config: &BenchConfig) -> Result<BenchReport, SynthError> {
+    let hand = HandKinematics::pptac()?;
+    let nominal = PinchMotion::nominal(&hand);
+    let weights = LossWeights::default();
+
+    let terrains: Vec<Terrain> = (0..config.comparison_terrains)
+        .map(|seed| Terrain::random(1000 + seed))
+        .collect();
+    let solvers = compare_solvers(&hand, &nominal, &terrains, &weights, &config.sgd);
 
     let mut builder = rayon::ThreadPoolBuilder::new();
     if let Some(threads) = config.threads {
@@ -226,7 +283,10 @@ impl std::fmt::Display for BenchReport {
             .map(|(reason, n)| format!("{reason} {n}"))
             .collect();
         writeln!(f, "outcomes: {}", outcomes.join(", "))?;
-        writeln!(f, "solvers on the same random terrains (one thread):")?;
+        writeln!(
+            f,
+            "solvers on the same frame problems (one thread; time per 100 frames):"
+        )?;
         for s in &self.solvers {
             writeln!(
                 f,
@@ -235,5 +295,34 @@ impl std::fmt::Display for BenchReport {
             )?;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn levenberg_marquardt_beats_gradient_descent_on_the_same_frames() {
+        let hand = HandKinematics::pptac().unwrap();
+        let nominal = PinchMotion::nominal(&hand);
+        let terrains = [Terrain::random(5), Terrain::random(6)];
+        let sgd = SgdOptions {
+            iterations: 300,
+            ..SgdOptions::default()
+        };
+        let figures = compare_solvers(&hand, &nominal, &terrains, &LossWeights::default(), &sgd);
+        for f in &figures {
+            println!(
+                "{}: mean loss {:.6}, worst {:.4} mm",
+                f.name, f.mean_loss, f.max_dome_error_mm
+            );
+        }
+        let (fast, converged) = (&figures[0], &figures[1]);
+        assert!(fast.mean_loss <= converged.mean_loss * 1.001);
+        for gradient_descent in &figures[2..] {
+            assert!(fast.mean_loss < gradient_descent.mean_loss);
+            assert!(fast.mean_iterations * 10.0 < gradient_descent.mean_iterations);
+        }
     }
 }

@@ -81,18 +81,30 @@ impl PinchMotion {
             q[4 * finger + 3] = 0.3; // DIP
         }
         q[12..16].copy_from_slice(&[1.0, 1.5, 0.5, 0.5]);
-        let world_from_wrist_at_palm_height_0 = hand.wrist_from_palm().inverse();
+        Self::from_start(hand, q, &hand.wrist_from_palm().inverse())
+    }
+
+    /// A pinch starting from a given hand pose (e.g. the first frame of a recorded
+    /// demonstration, for `pptac synth --nominal RECORDING`): the joints `q_rad` (JOINTS
+    /// order) and the wrist's rotation and horizontal position of `world_from_wrist` are
+    /// kept; the wrist height is re-seated so that the lowest dome just touches the table
+    /// plane z = 0 (the terrains' reference). Slide 25 mm, depths 1.5 mm.
+    pub fn from_start(
+        hand: &HandKinematics,
+        q_rad: [f64; JOINT_COUNT],
+        world_from_wrist: &Isometry3<f64>,
+    ) -> Self {
         let mut pose = HandPose::default();
-        hand.forward(&world_from_wrist_at_palm_height_0, &q, &mut pose);
+        hand.forward(world_from_wrist, &q_rad, &mut pose);
         let lowest_dome_bottom_m = Finger::ALL
             .iter()
             .map(|&f| pose.dome_centre_world_m[f.index()].z - hand.dome_radius_m(f))
             .fold(f64::INFINITY, f64::min);
-        let mut initial_wrist_position_m = world_from_wrist_at_palm_height_0.translation.vector;
+        let mut initial_wrist_position_m = world_from_wrist.translation.vector;
         initial_wrist_position_m.z -= lowest_dome_bottom_m;
         Self {
-            initial_q_rad: q,
-            initial_wrist_rotation: world_from_wrist_at_palm_height_0.rotation,
+            initial_q_rad: q_rad,
+            initial_wrist_rotation: world_from_wrist.rotation,
             initial_wrist_position_m,
             slide_m: 0.025,
             target_depth_m: [0.0015; 4],
@@ -210,7 +222,7 @@ impl SynthFrame {
 
 /// Synthesises the motion frame by frame (warm-started). Frame 0 starts from the motion's
 /// initial pose and is solved a few times, its L_wrist anchor moved each time to the last
-/// solution (a settled start: there is no previous frame to stay close to); frame i > 0 is
+/// solution (there is no previous frame to stay close to); frame i > 0 starts from and is
 /// anchored on frame i - 1.
 pub fn synthesize(
     hand: &HandKinematics,
@@ -272,7 +284,9 @@ pub(crate) fn run_frames(
     for (i, frame_targets) in targets.iter().enumerate() {
         // Frame 0 has no previous frame: anchoring its wrist on the nominal start pose would
         // leave a transient over the next frames (up to 50 rad/s^2 of joint acceleration on
-        // the slope), so it is re-solved with the anchor on its own solution until it settles.
+        // the slope), so it is re-solved with the anchor on its own solution a few times.
+        // (A free wrist at frame 0 was worse: it turns the wrist to spare the joints, and
+        // the following frames pay for it: +75 % mean loss, 17 rad/s^2.)
         let passes = if i == 0 { FIRST_FRAME_PASSES } else { 1 };
         let mut solution = None;
         for _ in 0..passes {

@@ -1,5 +1,5 @@
 //! Synthesised pinch motions: targets reached on every terrain, limits kept, little wrist
-//! motion, smooth joints, the state's velocities consistent, LM better than gradient descent.
+//! motion, smooth joints, the state's velocities consistent.
 #![allow(clippy::unwrap_used)] // test helpers unwrap like the tests themselves
 
 use pptac_devices::{Finger, JOINT_COUNT};
@@ -8,9 +8,9 @@ use pptac_state::{
     DEFORMATION_DEPTH, JOINT_POSITION, JOINT_VELOCITY, STATE_DIM, WRIST_HEIGHT, WRIST_HEIGHT_RATE,
 };
 use pptac_synth::{
-    FRAME_COUNT, FRAME_PERIOD_S, LossWeights, PinchMotion, SgdOptions, SolverOptions, SynthFrame,
-    Terrain, TerrainKind, TerrainMix, TrajectoryMeta, TrajectoryOptions, TrajectorySpec,
-    synthesize, synthesize_sgd, synthesize_trajectory,
+    FRAME_COUNT, FRAME_PERIOD_S, LossWeights, PinchMotion, SolverOptions, SynthFrame, Terrain,
+    TerrainKind, TerrainMix, TrajectoryMeta, TrajectoryOptions, TrajectorySpec, synthesize,
+    synthesize_trajectory,
 };
 
 fn run(terrain: &Terrain) -> (HandKinematics, PinchMotion, Vec<SynthFrame>) {
@@ -269,25 +269,22 @@ fn trajectories_are_smooth_and_velocities_match_the_positions() {
 }
 
 #[test]
-fn levenberg_marquardt_reaches_a_lower_loss_than_gradient_descent() {
+fn a_pinch_from_a_recorded_start_touches_the_table_and_keeps_the_pose() {
     let hand = HandKinematics::pptac().unwrap();
-    let motion = PinchMotion::nominal(&hand);
-    let weights = LossWeights::default();
-    let mean_loss = |frames: &[SynthFrame]| {
-        frames.iter().map(|f| f.loss.total()).sum::<f64>() / frames.len() as f64
-    };
-    for seed in [5, 6] {
-        let terrain = Terrain::random(seed);
-        let lm = synthesize(
-            &hand,
-            &motion,
-            &terrain,
-            &weights,
-            &SolverOptions::default(),
-        );
-        let sgd = synthesize_sgd(&hand, &motion, &terrain, &weights, &SgdOptions::default());
-        let (lm_loss, sgd_loss) = (mean_loss(&lm), mean_loss(&sgd));
-        println!("seed {seed}: LM {lm_loss:.5}, gradient descent {sgd_loss:.5}");
-        assert!(lm_loss <= sgd_loss, "{lm_loss} > {sgd_loss}");
-    }
+    let nominal = PinchMotion::nominal(&hand);
+    let lifted =
+        nalgebra::Translation3::new(0.01, -0.02, 0.07) * nominal.initial_world_from_wrist();
+    let motion = PinchMotion::from_start(&hand, nominal.initial_q_rad, &lifted);
+    let t = motion.initial_wrist_position_m;
+    assert!((t.x - lifted.translation.x).abs() < 1e-12);
+    assert!((t.y - lifted.translation.y).abs() < 1e-12);
+    assert!((t.z - nominal.initial_wrist_position_m.z).abs() < 1e-9);
+    let frames = synthesize(
+        &hand,
+        &motion,
+        &Terrain::flat(),
+        &LossWeights::default(),
+        &SolverOptions::default(),
+    );
+    assert!(frames.iter().all(|f| f.max_dome_error_m() < 0.5e-3));
 }
