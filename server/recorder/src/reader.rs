@@ -378,6 +378,10 @@ impl Recording {
         }
         let mut by_frame: BTreeMap<u64, bool> = BTreeMap::new();
         by_frame.extend(labels);
+        // Read-modify-write of one file: serialise the writers of this process (the
+        // console's handlers may label two sensors at once).
+        static LABELS_WRITE: Mutex<()> = Mutex::new(());
+        let _serial = LABELS_WRITE.lock().unwrap_or_else(PoisonError::into_inner);
         let mut all = self.all_labels()?;
         all.slip.insert(sensor, by_frame.into_iter().collect());
         fsutil::write_json_atomic(&self.dir.join(LABELS_FILE), &all)

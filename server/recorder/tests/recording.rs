@@ -650,6 +650,25 @@ fn labels_round_trip_and_export_is_self_contained() {
         vec![(0, false), (2, true), (5, false)]
     );
 
+    // Labels of different sensors set at once do not overwrite each other.
+    std::thread::scope(|scope| {
+        for sensor in [Finger::Thumb, Finger::Index] {
+            let recording = &recording;
+            scope.spawn(move || {
+                for round in 0..20u64 {
+                    recording
+                        .set_labels(sensor, vec![(round % 8, sensor == Finger::Thumb)])
+                        .unwrap();
+                }
+            });
+        }
+    });
+    assert_eq!(recording.labels(Finger::Thumb).unwrap(), vec![(3, true)]);
+    assert_eq!(recording.labels(Finger::Index).unwrap(), vec![(3, false)]);
+    recording
+        .set_labels(Finger::Thumb, vec![(0, false), (2, true), (5, false)])
+        .unwrap();
+
     let out = test_dir("labels-export");
     recording.export(&out).unwrap();
     assert!(matches!(
