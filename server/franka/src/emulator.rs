@@ -120,6 +120,8 @@ pub struct EmulatorSnapshot {
     pub recoveries: u32,
     /// Robot commands received during motions.
     pub commands: u64,
+    /// States sent during motions.
+    pub motion_states: u64,
     /// Largest commanded translational speed seen, m/s.
     pub max_speed_m_s: f64,
     /// Largest commanded translational acceleration seen, m/s^2.
@@ -518,6 +520,7 @@ impl FrankaEmulator {
                     stop_moves: 0,
                     recoveries: 0,
                     commands: 0,
+                    motion_states: 0,
                     max_speed_m_s: 0.0,
                     max_acceleration_m_s2: 0.0,
                     last_violation: None,
@@ -688,6 +691,9 @@ fn stream_states(shared: &Shared, udp: &UdpSocket) {
             if let (Some(client), false) = (robot.client_udp, robot.cut) {
                 let state = robot.state();
                 let _ = udp.send_to(state.as_bytes(), client);
+                if robot.motion.is_some() {
+                    robot.snapshot.motion_states += 1;
+                }
                 sent_id = Some(state.message_id.get());
             }
             let lockstep = robot.motion.and(robot.config.lockstep_wait);
