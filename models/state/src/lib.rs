@@ -172,6 +172,31 @@ pub fn slice(name: &str) -> Option<&'static StateSlice> {
     SLICES.iter().find(|s| s.name == name)
 }
 
+/// The layout as a value, for code that passes it around: [`SLICES`] and [`STATE_DIM`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StateLayout {
+    /// Every slice, in state order.
+    pub slices: &'static [StateSlice; 9],
+    /// Numbers per frame.
+    pub dim: usize,
+    /// [`LAYOUT_VERSION`].
+    pub version: u32,
+}
+
+impl StateLayout {
+    /// The PP-Tac policy state.
+    pub const PPTAC: StateLayout = StateLayout {
+        slices: &SLICES,
+        dim: STATE_DIM,
+        version: LAYOUT_VERSION,
+    };
+
+    /// The slice called `name` (see [`slice`]).
+    pub fn slice(&self, name: &str) -> Option<&'static StateSlice> {
+        self.slices.iter().find(|s| s.name == name)
+    }
+}
+
 /// Everything one state frame holds, in the units of the layout (before the cast to `f32`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct StateFrame {
@@ -362,6 +387,8 @@ mod tests {
         assert_eq!(slice("d_tac").map(|s| s.offset), Some(148));
         assert_eq!(slice("Omega").map(|s| s.range()), Some(140..146));
         assert!(slice("nothing").is_none());
+        assert_eq!(StateLayout::PPTAC.slice("q"), Some(&JOINT_POSITION));
+        assert_eq!(StateLayout::PPTAC.dim, 152);
     }
 
     #[test]
