@@ -42,21 +42,21 @@ impl FrameProblem<'_> {
             *q = q.clamp(lower, upper);
         }
         let mut velocity = crate::solve::Gradient::zeros();
-        let mut r = self.residual(&state, work.pose_mut());
+        let mut r = self.evaluate(&state, work);
         let mut best = (r.norm_squared(), state, r);
         for _ in 0..options.iterations {
             // d(loss)/dx = 2 J^T r.
             let gradient = self.gradient(&state, work.pose(), &r) * 2.0;
             velocity = velocity * options.momentum + gradient;
             state = apply_step(&state, &(-options.learning_rate * velocity), limits);
-            r = self.residual(&state, work.pose_mut());
+            r = self.evaluate(&state, work);
             let cost = r.norm_squared();
             if cost < best.0 {
                 best = (cost, state, r);
             }
         }
         let (_, state, r) = best;
-        self.residual(&state, work.pose_mut());
+        self.evaluate(&state, work);
         FrameSolution {
             state,
             loss: Self::breakdown(&r),

@@ -145,11 +145,13 @@ pub(crate) struct FrameProblem<'a> {
 
 /// Scratch space reused over frames and iterations: the pose of the current state and of
 /// the candidate being tried (their roles swap when the candidate is accepted, so that no
-/// 2.5 kB pose is copied).
+/// 2.5 kB pose is copied), and which state the current pose belongs to (the next frame starts
+/// from this frame's solution: its FK is already there).
 #[derive(Default)]
 pub(crate) struct Workspace {
     poses: [HandPose; 2],
     current: usize,
+    posed: Option<FrameState>,
 }
 
 impl Workspace {
@@ -158,19 +160,10 @@ impl Workspace {
         &self.poses[self.current]
     }
 
-    /// Where the FK of the current state is written.
-    pub(crate) fn pose_mut(&mut self) -> &mut HandPose {
-        &mut self.poses[self.current]
-    }
-
-    /// Where a candidate's FK is written.
-    fn candidate_mut(&mut self) -> &mut HandPose {
-        &mut self.poses[1 - self.current]
-    }
-
-    /// The candidate becomes the current state.
-    fn accept(&mut self) {
+    /// The candidate (FK in the other buffer) becomes the current state.
+    fn accept(&mut self, candidate: FrameState) {
         self.current = 1 - self.current;
+        self.posed = Some(candidate);
     }
 }
 
@@ -300,11 +293,30 @@ impl FrameProblem<'_> {
         (state.wrist_rotation * self.previous_rotation.inverse()).scaled_axis()
     }
 
-    /// Forward kinematics of `state` into `pose`, and the weighted residuals.
-    pub(crate) fn residual(&self, state: &FrameState, pose: &mut HandPose) -> Residual {
-        let s = Scales::new(self.weights);
+    /// The weighted residuals of `state` as the current state of `work`: its FK is computed
+    /// into `work.pose()` unless that already holds it.
+    pub(crate) fn evaluate(&self, state: &FrameState, work: &mut Workspace) -> Residual {
+        if work.posed.as_ref() != Some(state) {
+            let pose = &mut work.poses[work.current];
+            self.hand
+                .forward(&state.world_from_wrist(self.wrist_xy_m), &state.q_rad, pose);
+            work.posed = Some(*state);
+        }
+        self.residual_of(state, work.pose())
+    }
+
+    /// The weighted residuals of a candidate, its FK computed into the spare buffer (see
+    /// [`Workspace::accept`]).
+    fn evaluate_candidate(&self, state: &FrameState, work: &mut Workspace) -> Residual {
+        let pose = &mut work.poses[1 - work.current];
         self.hand
             .forward(&state.world_from_wrist(self.wrist_xy_m), &state.q_rad, pose);
+        self.residual_of(state, &work.poses[1 - work.current])
+    }
+
+    /// The weighted residuals of `state`, whose FK is `pose`.
+    fn residual_of(&self, state: &FrameState, pose: &HandPose) -> Residual {
+        let s = Scales::new(self.weights);
         let mut r = Residual::zeros();
         for f in 0..4 {
             let error = pose.dome_centre_world_m[f] - self.dome_targets_m[f];
@@ -431,7 +443,7 @@ impl FrameProblem<'_> {
         for (q, &(lower, upper)) in state.q_rad.iter_mut().zip(limits) {
             *q = q.clamp(lower, upper);
         }
-        let mut r = self.residual(&state, work.pose_mut());
+        let mut r = self.evaluate(&state, work);
         let mut cost = r.norm_squared();
         let mut damping = f64::NAN;
         let mut iterations = 0;
@@ -478,11 +490,11 @@ impl FrameProblem<'_> {
                 }
                 first_try = false;
                 let candidate = apply_step(&state, &step, limits);
-                let candidate_r = self.residual(&candidate, work.candidate_mut());
+                let candidate_r = self.evaluate_candidate(&candidate, work);
                 let candidate_cost = candidate_r.norm_squared();
                 if candidate_cost < cost {
                     state = candidate;
-                    work.accept();
+                    work.accept(candidate);
                     r = candidate_r;
                     cost = candidate_cost;
                     damping = (damping / 3.0).max(1e-12);
@@ -594,8 +606,9 @@ mod tests {
             wrist_rotation: UnitQuaternion::from_euler_angles(0.15, 1.45, 0.25),
             wrist_height_m: 0.12,
         };
-        let mut pose = HandPose::default();
-        let r = problem.residual(&state, &mut pose);
+        let mut work = Workspace::default();
+        let r = problem.evaluate(&state, &mut work);
+        let pose = work.pose().clone();
         let (normal, gradient) = problem.normal_equations(&state, &pose, &r);
 
         let mut jacobians = HandJacobians::default();
