@@ -8,9 +8,9 @@ use pptac_state::{
     DEFORMATION_DEPTH, JOINT_POSITION, JOINT_VELOCITY, STATE_DIM, WRIST_HEIGHT, WRIST_HEIGHT_RATE,
 };
 use pptac_synth::{
-    FRAME_COUNT, FRAME_PERIOD_S, LossWeights, PinchMotion, SolverOptions, SynthFrame, Terrain,
-    TerrainKind, TerrainMix, TrajectoryMeta, TrajectoryOptions, TrajectorySpec, synthesize,
-    synthesize_trajectory,
+    FRAME_COUNT, FRAME_PERIOD_S, LossWeights, PinchMotion, Rejection, SolverOptions, SynthFrame,
+    Terrain, TerrainKind, TerrainMix, TrajectoryMeta, TrajectoryOptions, TrajectorySpec,
+    synthesize, synthesize_trajectory,
 };
 
 fn run(terrain: &Terrain) -> (HandKinematics, PinchMotion, Vec<SynthFrame>) {
@@ -287,4 +287,44 @@ fn a_pinch_from_a_recorded_start_touches_the_table_and_keeps_the_pose() {
         &SolverOptions::default(),
     );
     assert!(frames.iter().all(|f| f.max_dome_error_m() < 0.5e-3));
+}
+
+#[test]
+fn the_filter_drops_a_pinch_that_drives_the_domes_into_each_other() {
+    let hand = HandKinematics::pptac().unwrap();
+    let mut motion = PinchMotion::nominal(&hand);
+    // Thumb and index domes start ~112 mm apart: sliding 50 mm each brings them within 12 mm.
+    motion.slide_m = 0.05;
+    let spec = TrajectorySpec::sample(
+        3,
+        0,
+        &TerrainMix::only(TerrainKind::Plane).weights(),
+        (0.001, 0.001),
+        motion.pinch_frame(&hand),
+    );
+    let mut states = Vec::new();
+    let meta = synthesize_trajectory(
+        &hand,
+        &motion,
+        &spec,
+        &TrajectoryOptions::default(),
+        &mut states,
+    );
+    println!("{:?}", meta.rejection);
+    let (reason, frame) = meta.rejection.unwrap();
+    assert!(
+        matches!(reason, Rejection::DomeDome | Rejection::KeypointKeypoint),
+        "{reason:?}"
+    );
+    assert!(frame > 50 && frame < FRAME_COUNT, "{frame}");
+    // The nominal 25 mm slide on the same terrain passes.
+    let nominal = PinchMotion::nominal(&hand);
+    let meta = synthesize_trajectory(
+        &hand,
+        &nominal,
+        &spec,
+        &TrajectoryOptions::default(),
+        &mut states,
+    );
+    assert_eq!(meta.rejection, None);
 }
