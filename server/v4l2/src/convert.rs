@@ -99,7 +99,40 @@ fn pick_rows(
     Ok(grey)
 }
 
+/// Whether a JPEG defines Huffman tables (a DHT segment before the scan). UVC bridges may
+/// send "MJPEG" frames without them, relying on the standard tables of JPEG Annex K.
+fn has_huffman_tables(data: &[u8]) -> bool {
+    // SOI, then segments `FF marker length(2, big endian, counting itself)` up to SOS.
+    let mut offset = 2;
+    while offset + 4 <= data.len() {
+        if data[offset] != 0xFF {
+            return false;
+        }
+        match data[offset + 1] {
+            0xC4 => return true,
+            0xDA => return false,
+            // Fill bytes before a marker.
+            0xFF => offset += 1,
+            _ => {
+                let length = usize::from(u16::from_be_bytes([data[offset + 2], data[offset + 3]]));
+                offset += 2 + length;
+            }
+        }
+    }
+    false
+}
+
+/// An `APP0 AVI1` segment: zune-jpeg then fills in the standard tables that are missing.
+const AVI1_SEGMENT: [u8; 9] = [0xFF, 0xE0, 0x00, 0x07, b'A', b'V', b'I', b'1', 0x00];
+
 fn grey_from_jpeg(data: &[u8], width: u32, height: u32) -> Result<Vec<u8>, ConvertError> {
+    let with_tables;
+    let data = if data.len() > 2 && !has_huffman_tables(data) {
+        with_tables = [&data[..2], &AVI1_SEGMENT[..], &data[2..]].concat();
+        with_tables.as_slice()
+    } else {
+        data
+    };
     use zune_jpeg::zune_core::bytestream::ZCursor;
     use zune_jpeg::zune_core::colorspace::ColorSpace;
     use zune_jpeg::zune_core::options::DecoderOptions;
@@ -203,6 +236,39 @@ mod tests {
             grey.iter().all(|&g| g.abs_diff(124) <= 3),
             "{:?}",
             &grey[..4]
+        );
+    }
+
+    /// Removes every DHT segment of a JPEG, as some UVC bridges send their frames.
+    fn strip_huffman_tables(jpeg: &[u8]) -> Vec<u8> {
+        let mut out = jpeg[..2].to_vec();
+        let mut offset = 2;
+        loop {
+            let marker = jpeg[offset + 1];
+            if marker == 0xDA {
+                out.extend_from_slice(&jpeg[offset..]);
+                return out;
+            }
+            let length = usize::from(u16::from_be_bytes([jpeg[offset + 2], jpeg[offset + 3]]));
+            if marker != 0xC4 {
+                out.extend_from_slice(&jpeg[offset..offset + 2 + length]);
+            }
+            offset += 2 + length;
+        }
+    }
+
+    #[test]
+    fn mjpeg_without_huffman_tables_decodes_with_the_standard_ones() {
+        let original =
+            image::GrayImage::from_fn(32, 24, |u, v| image::Luma([(u * 5 + v * 3) as u8]));
+        let jpeg = encode_jpeg(&original);
+        assert!(has_huffman_tables(&jpeg));
+        let stripped = strip_huffman_tables(&jpeg);
+        assert!(stripped.len() < jpeg.len() && !has_huffman_tables(&stripped));
+        // The encoder uses the Annex K tables, so the frame decodes to the same pixels.
+        assert_eq!(
+            to_grey(PixelFormat::Mjpeg, &stripped, 32, 24, 0).unwrap(),
+            to_grey(PixelFormat::Mjpeg, &jpeg, 32, 24, 0).unwrap()
         );
     }
 
