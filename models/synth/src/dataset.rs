@@ -134,7 +134,7 @@ impl SynthConfig {
     /// The settings that determine the content: stored in `meta/info.json`, and required to
     /// be equal when a run resumes into an existing folder. The count is not among them: a
     /// dataset can be extended with the same seed (its shards are the same).
-    fn fingerprint(&self, nominal: &PinchMotion) -> Value {
+    fn fingerprint(&self, nominal: &PinchMotion, pinch: &crate::PinchFrame) -> Value {
         let o = &self.options;
         json!({
             "format": DATASET_FORMAT,
@@ -144,6 +144,13 @@ impl SynthConfig {
             "frame_period_s": o.frame_period_s,
             "terrain_mix": self.mix.weights().iter().map(|(k, w)| (k.name().to_owned(), json!(w))).collect::<serde_json::Map<_, _>>(),
             "target_depth_range_m": [self.depth_range_m.0, self.depth_range_m.1],
+            "evaluation_terrains": {
+                "pinch_frame": { "origin_m": pinch.origin_m, "towards_fingers": pinch.towards_fingers },
+                "slope_angle_rad": crate::SLOPE_ANGLE_RAD,
+                "book_thickness_m": crate::BOOK_THICKNESS_M,
+                "curved_mean_height_m": crate::terrain::CURVED_MEAN_HEIGHT_M,
+                "curved_waves_amplitude_m_wavelength_m_direction_rad_phase_rad": crate::terrain::CURVED_WAVES.map(|(a, l, d, p)| [a, l, d, p]),
+            },
             "nominal": {
                 "initial_q_rad": nominal.initial_q_rad.to_vec(),
                 "initial_wrist_position_m": nominal.initial_wrist_position_m.as_slice().to_vec(),
@@ -580,7 +587,7 @@ pub fn run_synthesis(
     for dir in [&meta_dir, &data_dir] {
         std::fs::create_dir_all(dir).map_err(io_error(dir))?;
     }
-    let fingerprint = config.fingerprint(&nominal);
+    let fingerprint = config.fingerprint(&nominal, &nominal.pinch_frame(&hand));
     let info_path = meta_dir.join("info.json");
     let layout: Value = serde_json::from_str(&pptac_state::schema_json(hand.keypoint_names()))
         .unwrap_or(Value::Null);

@@ -110,12 +110,12 @@ pub const BOOK_THICKNESS_M: f64 = 0.02;
 /// Plane waves of the curved evaluation surface: (amplitude m, wavelength m, direction rad,
 /// phase rad). Fixed numbers (drawn once), so that every dataset shares the same surface;
 /// heights stay within [0, 3] cm around its 1.5 cm mean.
-const CURVED_WAVES: [(f64, f64, f64, f64); 3] = [
+pub(crate) const CURVED_WAVES: [(f64, f64, f64, f64); 3] = [
     (0.006, 0.140, 0.35, 1.1),
     (0.004, 0.090, 2.10, 4.0),
     (0.003, 0.060, -0.80, 2.6),
 ];
-const CURVED_MEAN_HEIGHT_M: f64 = 0.015;
+pub(crate) const CURVED_MEAN_HEIGHT_M: f64 = 0.015;
 
 /// The pinch's own horizontal frame: origin half-way between the thumb's and the fingers'
 /// start, `u` from the thumb towards the fingers. World surfaces are placed in it.
