@@ -1,13 +1,18 @@
-//! Grasp-motion synthesis for the PP-Tac hand (the optimisation core; pure, no I/O).
+//! Grasp-motion synthesis for the PP-Tac hand and the policy's training dataset.
 //!
-//! A motion is 100 frames. Each finger slides over its own terrain (a cubic spline of
-//! heights, [`Terrain`]); the nominal pinch ([`PinchMotion`]) moves the thumb and the fingers
-//! towards each other over the table while every dome is pressed into the surface by a target
-//! depth. Per frame, Levenberg-Marquardt solves the 16 hand joints, the wrist rotation and the
-//! wrist height (the wrist's x, y stay put) for
+//! A motion is 100 frames. Each finger slides over a terrain ([`Terrain`]: random per-finger
+//! spline tracks, or one of the four evaluation surfaces); the nominal pinch
+//! ([`PinchMotion`]) moves the thumb and the fingers towards each other while every dome is
+//! pressed into the surface by a target depth. Per frame, Levenberg-Marquardt solves the 16
+//! hand joints, the wrist rotation and the wrist height (the wrist's x, y stay put) for
 //! `L = L_ee (dome centres to targets) + L_delta (joints near the initial pose)
 //!    + L_wrist (little wrist rotation and height change from the previous frame)`,
-//! within the joint limits, warm-started from the previous frame. See `docs/synth.md`.
+//! within the joint limits, warm-started from the previous frame.
+//!
+//! On top: [`synthesize_trajectory`] (seeded terrain and depths, the 152-number states of
+//! `pptac_state`, the collision filter), [`run_synthesis`] (the sharded, resumable dataset
+//! writer behind `pptac synth`; the only part that does I/O) and [`bench`] (`pptac bench
+//! synth`). See `docs/synth.md`.
 //!
 //! Units: metres, radians. Per-finger arrays follow `Finger::ALL` (thumb, index, middle,
 //! ring); joint arrays follow `pptac_devices::JOINTS`.
