@@ -5,9 +5,9 @@
 //! ([`PinchMotion`]) moves the thumb and the fingers towards each other while every dome is
 //! pressed into the surface by a target depth. Per frame, Levenberg-Marquardt solves the 16
 //! hand joints, the wrist rotation and the wrist height (the wrist's x, y stay put) for
-//! `L = L_ee (dome centres to targets) + L_delta (joints near the initial pose)
-//!    + L_wrist (little wrist rotation and height change from the previous frame)`,
-//! within the joint limits, warm-started from the previous frame.
+//! `L = L_ee + L_delta + L_wrist` (dome centres to targets; joints near the initial pose;
+//! little wrist rotation and height change from the previous frame), within the joint
+//! limits, warm-started from the previous frame.
 //!
 //! On top: [`synthesize_trajectory`] (seeded terrain and depths, the 152-number states of
 //! `pptac_state`, the collision filter), [`run_synthesis`] (the sharded, resumable dataset
