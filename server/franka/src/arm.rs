@@ -18,7 +18,7 @@ use franka::{
 use pptac_devices::{Arm, ArmFault, ArmState, DeviceError, DeviceInfo, WristPose};
 
 use crate::FrankaArmError;
-use crate::config::{ControllerChoice, FrankaConfig, RealtimePolicy};
+use crate::config::{ControllerChoice, FrankaConfig, RealtimePolicy, WorkspaceBox};
 use crate::motion::{
     ArmFrames, CartesianPlanner, column_major_from_isometry, isometry_from_column_major,
 };
@@ -123,6 +123,7 @@ pub struct FrankaArm {
     shared: Arc<Shared>,
     state_timeout: Duration,
     resume_timeout: Duration,
+    workspace: Option<WorkspaceBox>,
     worker: Option<JoinHandle<()>>,
 }
 
@@ -170,6 +171,7 @@ impl FrankaArm {
                 shared,
                 state_timeout: Duration::from_millis(config.state_timeout_ms),
                 resume_timeout: Duration::from_millis(config.resume_timeout_ms),
+                workspace: config.workspace,
                 worker: Some(worker),
             }),
             Ok(Err(error)) => {
@@ -247,6 +249,19 @@ impl Arm for FrankaArm {
                 device: self.device(),
                 reason: "target pose is not finite".into(),
             });
+        }
+        if let Some(workspace) = &self.workspace {
+            if !workspace.contains(&pose.translation.vector) {
+                return Err(DeviceError::Refused {
+                    device: self.device(),
+                    reason: format!(
+                        "target wrist position {:?} m is outside the workspace {:?}..{:?} m",
+                        pose.translation.vector.as_slice(),
+                        workspace.min_m,
+                        workspace.max_m
+                    ),
+                });
+            }
         }
         let mut status = self.shared.status();
         if let Some(reason) = status.refusal() {

@@ -56,6 +56,23 @@ impl PoseConfig {
     }
 }
 
+/// An axis-aligned box in the world frame that wrist targets must lie in, metres.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WorkspaceBox {
+    /// Lowest x, y, z of the wrist origin, metres.
+    pub min_m: [f64; 3],
+    /// Highest x, y, z of the wrist origin, metres.
+    pub max_m: [f64; 3],
+}
+
+impl WorkspaceBox {
+    /// Whether the world point `position_m` lies inside (bounds included).
+    pub fn contains(&self, position_m: &nalgebra::Vector3<f64>) -> bool {
+        (0..3).all(|axis| (self.min_m[axis]..=self.max_m[axis]).contains(&position_m[axis]))
+    }
+}
+
 /// Configuration of the Franka Research 3, as embedded in `lab.toml`. Unknown fields are
 /// refused so that a typo does not pass silently.
 ///
@@ -102,6 +119,9 @@ pub struct FrankaConfig {
     /// The hand's wrist frame in the arm's flange frame.
     #[serde(default)]
     pub flange_from_wrist: PoseConfig,
+    /// When set, wrist targets outside this world-frame box are refused.
+    #[serde(default)]
+    pub workspace: Option<WorkspaceBox>,
     /// Without a robot state for this long the arm counts as disconnected, milliseconds.
     #[serde(default = "default_state_timeout_ms")]
     pub state_timeout_ms: u64,
@@ -150,6 +170,7 @@ impl FrankaConfig {
             stop_angular_deceleration_rad_s2: default_stop_angular_deceleration(),
             world_from_base: PoseConfig::default(),
             flange_from_wrist: PoseConfig::default(),
+            workspace: None,
             state_timeout_ms: default_state_timeout_ms(),
             resume_timeout_ms: default_resume_timeout_ms(),
         }
@@ -197,6 +218,19 @@ impl FrankaConfig {
             if !(value.is_finite() && value > 0.0 && value <= limit) {
                 return Err(FrankaArmError::Config(format!(
                     "{name} = {value} must be above 0 and at most {limit:.3} (FR3 limit)"
+                )));
+            }
+        }
+        if let Some(workspace) = &self.workspace {
+            let ordered = (0..3).all(|axis| {
+                workspace.min_m[axis].is_finite()
+                    && workspace.max_m[axis].is_finite()
+                    && workspace.min_m[axis] < workspace.max_m[axis]
+            });
+            if !ordered {
+                return Err(FrankaArmError::Config(format!(
+                    "workspace {:?}..{:?} must have finite min < max on every axis",
+                    workspace.min_m, workspace.max_m
                 )));
             }
         }
@@ -264,6 +298,32 @@ mod tests {
             ..FrankaConfig::for_address("x")
         };
         assert!(nan.validate().is_err());
+    }
+
+    #[test]
+    fn the_workspace_box_parses_checks_and_contains() {
+        let text =
+            "address = \"x\"\nworkspace = { min_m = [0.2, -0.4, 0.0], max_m = [0.7, 0.4, 0.6] }";
+        let config: FrankaConfig = toml::from_str(text).unwrap();
+        config.validate().unwrap();
+        let workspace = config.workspace.unwrap();
+        assert!(workspace.contains(&nalgebra::Vector3::new(0.5, 0.0, 0.3)));
+        assert!(workspace.contains(&nalgebra::Vector3::new(0.7, 0.4, 0.0)));
+        assert!(!workspace.contains(&nalgebra::Vector3::new(0.5, 0.0, -0.01)));
+        let inverted = FrankaConfig {
+            workspace: Some(WorkspaceBox {
+                min_m: [0.0, 0.0, 0.5],
+                max_m: [1.0, 1.0, 0.4],
+            }),
+            ..FrankaConfig::for_address("x")
+        };
+        assert!(
+            inverted
+                .validate()
+                .unwrap_err()
+                .to_string()
+                .contains("workspace")
+        );
     }
 
     #[test]

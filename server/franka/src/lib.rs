@@ -18,7 +18,7 @@ pub mod emulator;
 pub mod motion;
 
 pub use arm::FrankaArm;
-pub use config::{ControllerChoice, FrankaConfig, PoseConfig, RealtimePolicy};
+pub use config::{ControllerChoice, FrankaConfig, PoseConfig, RealtimePolicy, WorkspaceBox};
 pub use emulator::{EmulatorConfig, EmulatorSnapshot, FrankaEmulator};
 
 /// Errors of opening the arm.

@@ -11,7 +11,7 @@ use pptac_devices::{Arm, ArmState, DeviceError, WristPose};
 use pptac_franka::motion::ArmFrames;
 use pptac_franka::{
     EmulatorConfig, FrankaArm, FrankaArmError, FrankaConfig, FrankaEmulator, PoseConfig,
-    RealtimePolicy,
+    RealtimePolicy, WorkspaceBox,
 };
 
 fn config_for(emulator: &FrankaEmulator) -> FrankaConfig {
@@ -183,6 +183,36 @@ fn a_target_is_reached_within_the_speed_and_acceleration_limits() {
     assert!(state.faults.is_empty() && !state.stopped, "{state:?}");
     // Identity frames are not what was tested.
     assert_ne!(config.frames(), ArmFrames::default());
+}
+
+#[test]
+fn targets_outside_the_workspace_are_refused_without_moving() {
+    let emulator = FrankaEmulator::start(lockstep()).unwrap();
+    let mut config = config_for(&emulator);
+    let mut arm = FrankaArm::open(&config).unwrap();
+    let here = state(&mut arm).wrist.world_from_wrist.translation.vector;
+    drop(arm);
+    let margin = 0.1;
+    config.workspace = Some(WorkspaceBox {
+        min_m: [here.x - margin, here.y - margin, here.z - margin],
+        max_m: [here.x + margin, here.y + margin, here.z + margin],
+    });
+    let mut arm = FrankaArm::open(&config).unwrap();
+    let start_pose = state(&mut arm).wrist.world_from_wrist;
+    let error = arm
+        .command_wrist_pose(&offset(&start_pose, 0.2, 0.0))
+        .unwrap_err();
+    assert!(
+        error.to_string().contains("outside the workspace"),
+        "{error}"
+    );
+    std::thread::sleep(Duration::from_millis(20));
+    assert_eq!(emulator.snapshot().moves_started, 0);
+    arm.command_wrist_pose(&offset(&start_pose, 0.05, 0.0))
+        .unwrap();
+    wait_until("inside target taken", Duration::from_secs(5), || {
+        emulator.snapshot().moves_started == 1
+    });
 }
 
 #[test]
