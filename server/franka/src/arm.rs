@@ -250,18 +250,18 @@ impl Arm for FrankaArm {
                 reason: "target pose is not finite".into(),
             });
         }
-        if let Some(workspace) = &self.workspace {
-            if !workspace.contains(&pose.translation.vector) {
-                return Err(DeviceError::Refused {
-                    device: self.device(),
-                    reason: format!(
-                        "target wrist position {:?} m is outside the workspace {:?}..{:?} m",
-                        pose.translation.vector.as_slice(),
-                        workspace.min_m,
-                        workspace.max_m
-                    ),
-                });
-            }
+        if let Some(workspace) = &self.workspace
+            && !workspace.contains(&pose.translation.vector)
+        {
+            return Err(DeviceError::Refused {
+                device: self.device(),
+                reason: format!(
+                    "target wrist position {:?} m is outside the workspace {:?}..{:?} m",
+                    pose.translation.vector.as_slice(),
+                    workspace.min_m,
+                    workspace.max_m
+                ),
+            });
         }
         let mut status = self.shared.status();
         if let Some(reason) = status.refusal() {
