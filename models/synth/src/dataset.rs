@@ -473,13 +473,22 @@ struct ShardJob<'a> {
 }
 
 impl ShardJob<'_> {
-    fn run(&self, shard: u64, first_index: u64, count: u64) -> Result<ShardSummary, SynthError> {
+    /// Makes shard `shard` (indices `first_index..first_index + count`); `data` is the
+    /// worker's reused state buffer (61 MB a shard: reusing it spares the kernel zeroing
+    /// fresh pages every shard).
+    fn run(
+        &self,
+        shard: u64,
+        first_index: u64,
+        count: u64,
+        data: &mut Vec<f32>,
+    ) -> Result<ShardSummary, SynthError> {
         let config = self.config;
         let pinch = self.nominal.pinch_frame(self.hand);
         let weights = config.mix.weights();
         let frames = self.nominal.frame_count;
         let mut states = Vec::with_capacity(frames);
-        let mut data: Vec<f32> = Vec::new();
+        data.clear();
         let mut trajectories = Vec::with_capacity(count as usize);
         let mut summary = ShardSummary {
             info: ShardInfo {
@@ -650,9 +659,9 @@ pub fn run_synthesis(
         .map_err(|e| SynthError::ThreadPool(e.to_string()))?;
     let computed: Vec<ShardSummary> = pool.install(|| {
         todo.par_iter()
-            .map(|&shard| {
+            .map_init(Vec::new, |data, &shard| {
                 let (first, count) = range(shard);
-                job.run(shard, first, count)
+                job.run(shard, first, count, data)
             })
             .collect::<Result<_, _>>()
     })?;
