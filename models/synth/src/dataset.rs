@@ -102,7 +102,8 @@ pub struct SynthConfig {
     pub seed: u64,
     /// Worker threads; `None`: one per core.
     pub threads: Option<usize>,
-    /// Trajectory indices per shard.
+    /// Trajectory indices per shard. Memory: each worker holds one shard's states,
+    /// 61 kB per trajectory (61 MB at the default 1000).
     pub shard_size: u64,
     /// The nominal pinch; `None`: [`PinchMotion::nominal`] of the PP-Tac hand.
     pub nominal: Option<PinchMotion>,
@@ -562,7 +563,8 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 
 /// Makes (or completes) the dataset of `config`; `progress` is called from the worker
 /// threads as trajectories finish. Safe to rerun after an interruption: complete shards are
-/// kept, the others redone; a folder made with other settings is refused.
+/// kept, the others redone; a folder made with other settings is refused. Two runs must not
+/// write into the same folder at the same time (nothing locks it).
 pub fn run_synthesis(
     config: SynthConfig,
     progress: &(dyn Fn(Progress) + Sync),
