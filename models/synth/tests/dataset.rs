@@ -2,6 +2,7 @@
 //! made with other settings, and readable from Python (numpy) with the documented shapes.
 #![allow(clippy::unwrap_used)]
 
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
@@ -123,7 +124,9 @@ fn an_interrupted_run_resumes_and_skips_complete_shards() {
 #[test]
 fn the_dataset_reads_back_in_python() {
     let Some(python) = std::env::var_os("PPTAC_PYTHON") else {
-        eprintln!(
+        // Straight to the process's stderr: the test harness captures eprintln!.
+        let _ = writeln!(
+            std::io::stderr(),
             "\n!!!!!!!! PYTHON CHECK DID NOT RUN: set PPTAC_PYTHON to a Python with numpy \
              (models/synth/scripts/requirements.txt), e.g. /root/.cache/pptac-venv-synth/bin/python !!!!!!!!\n"
         );
