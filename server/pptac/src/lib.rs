@@ -3,6 +3,7 @@
 
 pub mod api;
 pub mod bench;
+pub mod cli_calibrate;
 pub mod config;
 pub mod control;
 pub mod controller;
@@ -10,3 +11,4 @@ pub mod lab;
 pub mod serve;
 pub mod state;
 pub mod tactile;
+pub mod wizard;

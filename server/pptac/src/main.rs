@@ -4,7 +4,7 @@ use std::net::IpAddr;
 use std::path::PathBuf;
 
 use clap::{Parser, Subcommand};
-use pptac::{bench, serve};
+use pptac::{bench, cli_calibrate, serve};
 
 /// PP-Tac Console: runs the tactile dexterous-hand lab (R-Tac sensors, 16-DoF hand, FR3 arm),
 /// simulated by default, and serves its dashboard and REST/WebSocket API.
@@ -38,6 +38,10 @@ enum Command {
         #[command(subcommand)]
         what: bench::BenchCommand,
     },
+    /// Calibrate one R-Tac sensor from pin-jig captures (and an optional ball press).
+    Calibrate(cli_calibrate::CalibrateArgs),
+    /// Reconstruct depth and normals of frames with a calibration file.
+    Reconstruct(cli_calibrate::ReconstructArgs),
 }
 
 /// Options of `pptac serve`.
@@ -80,6 +84,8 @@ fn main() -> std::process::ExitCode {
             static_dir: args.static_dir,
         }),
         Command::Bench { what } => bench::run(what),
+        Command::Calibrate(args) => cli_calibrate::run_calibrate(&args),
+        Command::Reconstruct(args) => cli_calibrate::run_reconstruct(&args),
         Command::DxlEmulator { link, baud, ids } => run_dxl_emulator(link, baud, &ids),
     };
     match result {

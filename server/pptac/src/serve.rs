@@ -59,7 +59,9 @@ pub fn start_lab(
     token: String,
     data_dir: PathBuf,
 ) -> anyhow::Result<RunningLab> {
-    let lab = lab::build(&config)?;
+    let mut lab = lab::build(&config)?;
+    // Sensors start on their active calibration from the data folder, when they have one.
+    crate::wizard::load_active_models(&data_dir, &mut lab.devices.sensor_models);
     let (handle, loop_thread) = control::spawn(lab.devices, lab.clock, config.control_loop.rate_hz)
         .context("cannot start the control loop")?;
     let state = AppState {
@@ -69,6 +71,7 @@ pub fn start_lab(
         sim: lab.sim,
         events: Arc::new(Mutex::new(VecDeque::new())),
         started: Instant::now(),
+        wizard: Arc::new(crate::wizard::Wizard::new(&data_dir)),
         data_dir: Arc::new(data_dir),
     };
     Ok(RunningLab { state, loop_thread })

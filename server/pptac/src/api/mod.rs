@@ -4,6 +4,7 @@
 //! the loop, so a slow or stuck client cannot delay a tick.
 
 mod auth;
+mod calibration;
 mod error;
 mod routes;
 mod sim;
@@ -48,6 +49,8 @@ pub struct AppState {
     pub started: Instant,
     /// The data folder.
     pub data_dir: Arc<PathBuf>,
+    /// The calibration wizard's sessions and calibration store (in the data folder).
+    pub wizard: Arc<crate::wizard::Wizard>,
 }
 
 impl AppState {
@@ -109,7 +112,12 @@ pub fn router(state: AppState, static_dir: Option<PathBuf>) -> (Router, utoipa::
         .routes(routes!(routes::get_config))
         .routes(routes!(routes::events))
         .routes(routes!(routes::estop))
-        .routes(routes!(routes::sensor_frame_png));
+        .routes(routes!(routes::sensor_frame_png))
+        .routes(routes!(calibration::list_sessions))
+        .routes(routes!(calibration::get_session))
+        .routes(routes!(calibration::overlay_png))
+        .routes(routes!(calibration::capture_png))
+        .routes(routes!(calibration::list_calibrations));
     let protected = OpenApiRouter::new()
         .routes(routes!(routes::put_config))
         .routes(routes!(routes::release_estop))
@@ -118,6 +126,13 @@ pub fn router(state: AppState, static_dir: Option<PathBuf>) -> (Router, utoipa::
         .routes(routes!(sim::scene))
         .routes(routes!(sim::faults))
         .routes(routes!(sim::indenter))
+        .routes(routes!(calibration::create_session))
+        .routes(routes!(calibration::capture_step))
+        .routes(routes!(calibration::retake_step))
+        .routes(routes!(calibration::simulate_step))
+        .routes(routes!(calibration::solve))
+        .routes(routes!(calibration::accept))
+        .routes(routes!(calibration::activate))
         .route_layer(axum::middleware::from_fn_with_state(
             state.clone(),
             auth::require_token,

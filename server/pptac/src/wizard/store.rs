@@ -1,0 +1,309 @@
+//! The wizard's files in the data folder.
+//!
+//! ```text
+//! <data>/calibration/<sensor>/
+//!     active.json                          {"calibration_id": "..."}: the one in use
+//!     calibrations/<cid>.json              accepted calibration files (never overwritten)
+//!     calibrations/<cid>.ref.png           the reference frame each was solved with
+//!     sessions/<sid>/session.json          the session: steps, verdicts, solve
+//!     sessions/<sid>/ref.png, NN_NN_...png, ball.png   captures
+//!     sessions/<sid>/candidate.json        the last solve's calibration, until accepted
+//!     sessions/<sid>/overlay.png           the last solve's reprojection overlay
+//! ```
+//! Every JSON file is written to a temporary name beside it, fsynced and renamed, so a crash
+//! leaves the old or the new version, never half of one.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::SystemTime;
+
+use image::GrayImage;
+use pptac_calibration::SensorCalibration;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use super::session::Session;
+use super::time::{compact_utc, iso8601_utc};
+
+/// Name of the active-calibration pointer file.
+const ACTIVE_FILE: &str = "active.json";
+
+/// `{"calibration_id": ...}`.
+#[derive(Debug, Serialize, Deserialize)]
+struct ActivePointer {
+    calibration_id: String,
+}
+
+/// An accepted calibration in the store.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct CalibrationEntry {
+    /// Calibration id.
+    pub id: String,
+    /// Sensor.
+    pub sensor: String,
+    /// When its captures were taken (ISO 8601).
+    pub captured_at: String,
+    /// RMS reprojection error, px.
+    pub rms_px: f64,
+    /// Where its depth table came from.
+    pub depth_table_source: String,
+    /// Whether the live pipeline uses it.
+    pub active: bool,
+    /// Path of the file.
+    pub path: String,
+}
+
+/// Files of the wizard under one data folder. Mutations are serialised by the caller (the
+/// API holds one lock around read-modify-write of a session).
+#[derive(Debug)]
+pub struct Store {
+    root: PathBuf,
+    counter: AtomicU64,
+}
+
+/// Checks an id taken from a URL: letters, digits, `-` and `_` only (no path tricks).
+pub fn valid_id(id: &str) -> bool {
+    !id.is_empty()
+        && id.len() <= 80
+        && id
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
+}
+
+/// Writes bytes atomically: temporary file, fsync, rename, fsync of the folder.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir)?;
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "file".into());
+    let temp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+    let result = (|| {
+        let mut file = std::fs::File::create(&temp)?;
+        file.write_all(bytes)?;
+        file.sync_all()?;
+        std::fs::rename(&temp, path)?;
+        std::fs::File::open(dir)?.sync_all()
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&temp);
+    }
+    result
+}
+
+/// Encodes an 8-bit grey image as PNG.
+pub fn encode_png(image: &GrayImage) -> Result<Vec<u8>, image::ImageError> {
+    let mut bytes = Vec::new();
+    image.write_to(
+        &mut std::io::Cursor::new(&mut bytes),
+        image::ImageFormat::Png,
+    )?;
+    Ok(bytes)
+}
+
+impl Store {
+    /// The store under `<data_dir>/calibration`.
+    pub fn new(data_dir: &Path) -> Self {
+        Self {
+            root: data_dir.join("calibration"),
+            counter: AtomicU64::new(0),
+        }
+    }
+
+    fn sensor_dir(&self, sensor: &str) -> PathBuf {
+        self.root.join(sensor)
+    }
+
+    /// Folder of a session.
+    pub fn session_dir(&self, sensor: &str, session_id: &str) -> PathBuf {
+        self.sensor_dir(sensor).join("sessions").join(session_id)
+    }
+
+    /// Folder of the accepted calibrations.
+    pub fn calibrations_dir(&self, sensor: &str) -> PathBuf {
+        self.sensor_dir(sensor).join("calibrations")
+    }
+
+    /// A fresh id, `<prefix><UTC time>-<n>`: sortable by time, unique in this process and,
+    /// through the nanoseconds, across restarts.
+    pub fn new_id(&self, prefix: &str) -> String {
+        let now = SystemTime::now();
+        let nanos = now
+            .duration_since(SystemTime::UNIX_EPOCH)
+            .map_or(0, |d| d.subsec_nanos());
+        let n = self.counter.fetch_add(1, Ordering::Relaxed);
+        format!("{prefix}{}-{:05}{n}", compact_utc(now), nanos / 10_000)
+    }
+
+    /// Saves a session (atomically), bumping its revision and time stamp.
+    pub fn save_session(&self, session: &mut Session) -> std::io::Result<()> {
+        session.revision += 1;
+        session.updated_at = iso8601_utc(SystemTime::now());
+        session.refresh();
+        let json = serde_json::to_vec_pretty(session).map_err(std::io::Error::other)?;
+        write_atomic(
+            &self
+                .session_dir(&session.sensor, &session.id)
+                .join("session.json"),
+            &json,
+        )
+    }
+
+    /// Loads a session; `Ok(None)` when there is none of that id.
+    pub fn load_session(&self, sensor: &str, session_id: &str) -> std::io::Result<Option<Session>> {
+        if !valid_id(session_id) {
+            return Ok(None);
+        }
+        let path = self.session_dir(sensor, session_id).join("session.json");
+        let text = match std::fs::read_to_string(&path) {
+            Ok(text) => text,
+            Err(error) if error.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(error) => return Err(error),
+        };
+        serde_json::from_str(&text)
+            .map(Some)
+            .map_err(|e| std::io::Error::other(format!("{}: {e}", path.display())))
+    }
+
+    /// Ids of a sensor's sessions, oldest first.
+    pub fn session_ids(&self, sensor: &str) -> Vec<String> {
+        let mut ids: Vec<String> = std::fs::read_dir(self.sensor_dir(sensor).join("sessions"))
+            .into_iter()
+            .flatten()
+            .filter_map(Result::ok)
+            .filter(|entry| entry.path().join("session.json").is_file())
+            .map(|entry| entry.file_name().to_string_lossy().into_owned())
+            .filter(|id| valid_id(id))
+            .collect();
+        ids.sort();
+        ids
+    }
+
+    /// Saves a capture of a session.
+    pub fn save_capture(
+        &self,
+        sensor: &str,
+        session_id: &str,
+        file: &str,
+        image: &GrayImage,
+    ) -> std::io::Result<()> {
+        let png = encode_png(image).map_err(std::io::Error::other)?;
+        write_atomic(&self.session_dir(sensor, session_id).join(file), &png)
+    }
+
+    /// Loads a capture of a session.
+    pub fn load_capture(
+        &self,
+        session: &Session,
+        file: &str,
+    ) -> Result<GrayImage, pptac_calibration::InputError> {
+        pptac_calibration::load_gray_png(
+            &self.session_dir(&session.sensor, &session.id).join(file),
+            session.intrinsics.width,
+            session.intrinsics.height,
+        )
+    }
+
+    /// Id of the active calibration of a sensor.
+    pub fn active_id(&self, sensor: &str) -> Option<String> {
+        let text = std::fs::read_to_string(self.sensor_dir(sensor).join(ACTIVE_FILE)).ok()?;
+        let pointer: ActivePointer = serde_json::from_str(&text).ok()?;
+        valid_id(&pointer.calibration_id).then_some(pointer.calibration_id)
+    }
+
+    /// Makes a stored calibration the active one.
+    pub fn set_active(&self, sensor: &str, calibration_id: &str) -> std::io::Result<()> {
+        let json = serde_json::to_vec(&ActivePointer {
+            calibration_id: calibration_id.to_owned(),
+        })
+        .map_err(std::io::Error::other)?;
+        write_atomic(&self.sensor_dir(sensor).join(ACTIVE_FILE), &json)
+    }
+
+    /// Path of a stored calibration file.
+    pub fn calibration_path(&self, sensor: &str, calibration_id: &str) -> PathBuf {
+        self.calibrations_dir(sensor)
+            .join(format!("{calibration_id}.json"))
+    }
+
+    /// Path of the reference frame stored with a calibration.
+    pub fn calibration_reference_path(&self, sensor: &str, calibration_id: &str) -> PathBuf {
+        self.calibrations_dir(sensor)
+            .join(format!("{calibration_id}.ref.png"))
+    }
+
+    /// Stores an accepted calibration and its reference under a new id (earlier ones stay).
+    pub fn add_calibration(
+        &self,
+        sensor: &str,
+        calibration: &SensorCalibration,
+        reference: &GrayImage,
+    ) -> anyhow::Result<String> {
+        let id = self.new_id("c");
+        let png = encode_png(reference)?;
+        // The reference first: a calibration file is only ever listed with its reference.
+        write_atomic(&self.calibration_reference_path(sensor, &id), &png)?;
+        calibration.write_atomic(&self.calibration_path(sensor, &id))?;
+        Ok(id)
+    }
+
+    /// Loads a stored calibration and its reference (checked against the camera's size).
+    pub fn load_calibration(
+        &self,
+        sensor: &str,
+        calibration_id: &str,
+        width: u32,
+        height: u32,
+    ) -> anyhow::Result<(SensorCalibration, GrayImage)> {
+        anyhow::ensure!(
+            valid_id(calibration_id),
+            "bad calibration id {calibration_id:?}"
+        );
+        let calibration = SensorCalibration::load(
+            &self.calibration_path(sensor, calibration_id),
+            width,
+            height,
+        )?;
+        let reference = pptac_calibration::load_gray_png(
+            &self.calibration_reference_path(sensor, calibration_id),
+            width,
+            height,
+        )?;
+        Ok((calibration, reference))
+    }
+
+    /// Every stored calibration of a sensor, oldest first.
+    pub fn list_calibrations(&self, sensor: &str) -> Vec<CalibrationEntry> {
+        let active = self.active_id(sensor);
+        let mut entries: Vec<CalibrationEntry> = std::fs::read_dir(self.calibrations_dir(sensor))
+            .into_iter()
+            .flatten()
+            .filter_map(Result::ok)
+            .filter_map(|entry| {
+                let name = entry.file_name().to_string_lossy().into_owned();
+                let id = name.strip_suffix(".json")?.to_owned();
+                if !valid_id(&id) {
+                    return None;
+                }
+                let text = std::fs::read_to_string(entry.path()).ok()?;
+                let calibration: SensorCalibration = serde_json::from_str(&text).ok()?;
+                Some(CalibrationEntry {
+                    active: active.as_deref() == Some(id.as_str()),
+                    id,
+                    sensor: sensor.to_owned(),
+                    captured_at: calibration.captured_at,
+                    rms_px: calibration.rms_px,
+                    depth_table_source: calibration.depth_table.source,
+                    path: entry.path().display().to_string(),
+                })
+            })
+            .collect();
+        entries.sort_by(|a, b| a.id.cmp(&b.id));
+        entries
+    }
+}
