@@ -22,9 +22,10 @@ sudo_if_needed() {
 need_apt=()
 command -v cc >/dev/null 2>&1 || need_apt+=(build-essential)
 command -v pkg-config >/dev/null 2>&1 || need_apt+=(pkg-config)
+# The V4L2 driver's bindings are generated at build time (bindgen needs libclang).
+ls /usr/lib/llvm-*/lib/libclang.so* /usr/lib/x86_64-linux-gnu/libclang-*.so* >/dev/null 2>&1 || need_apt+=(libclang-dev)
 if [ "$mode" != "--run" ]; then
   command -v check_urdf >/dev/null 2>&1 || need_apt+=(liburdfdom-tools)
-  [ -e /usr/lib/llvm-14/lib/libclang.so ] || ls /usr/lib/x86_64-linux-gnu/libclang-*.so* >/dev/null 2>&1 || need_apt+=(libclang-dev)
   python3 -c 'import venv, ensurepip' >/dev/null 2>&1 || need_apt+=(python3-venv)
 fi
 if [ ${#need_apt[@]} -gt 0 ]; then

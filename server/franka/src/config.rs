@@ -10,7 +10,7 @@ use crate::motion::{ArmFrames, MotionLimits};
 const CYCLE_S: f64 = 0.001;
 
 /// Whether the control thread must get realtime priority.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum RealtimePolicy {
     /// Require a `PREEMPT_RT` kernel and `SCHED_FIFO` rights (libfranka's default); the
@@ -23,7 +23,7 @@ pub enum RealtimePolicy {
 }
 
 /// The robot's internal controller that tracks the generated poses.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ControllerChoice {
     /// Cartesian impedance (compliant at the EE: suits contact with the terrain).
@@ -35,7 +35,7 @@ pub enum ControllerChoice {
 
 /// A rigid transform in the config: translation in metres, then roll-pitch-yaw in radians
 /// (rotation about x, then y, then z of the fixed frame).
-#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PoseConfig {
     /// Translation, metres.
@@ -57,7 +57,7 @@ impl PoseConfig {
 }
 
 /// An axis-aligned box in the world frame that wrist targets must lie in, metres.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct WorkspaceBox {
     /// Lowest x, y, z of the wrist origin, metres.
@@ -84,7 +84,7 @@ impl WorkspaceBox {
 /// world_from_base = { translation_m = [0.0, 0.0, 0.0], rpy_rad = [0.0, 0.0, 0.0] }
 /// flange_from_wrist = { translation_m = [0.0, 0.0, 0.012], rpy_rad = [0.0, 0.0, -0.785398] }
 /// ```
-#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FrankaConfig {
     /// The robot's FCI address: an IP or host name, optionally `:port` (default 1337).

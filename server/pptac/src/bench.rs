@@ -30,6 +30,15 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 120.0)]
         rate_hz: f64,
     },
+    /// Grasp-motion synthesis: trajectories/s, loss distribution, solver against SGD.
+    Synth {
+        /// Trajectories of the throughput run.
+        #[arg(long)]
+        trajectories: Option<u64>,
+        /// Worker threads (default: one per core).
+        #[arg(long)]
+        threads: Option<usize>,
+    },
 }
 
 /// Runs a benchmark and prints its figures.
@@ -41,6 +50,10 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
             client_rate_hz,
             rate_hz,
         } => bench_loop(seconds, clients, client_rate_hz, rate_hz),
+        BenchCommand::Synth {
+            trajectories,
+            threads,
+        } => crate::cli_synth::bench(trajectories, threads),
     }
 }
 

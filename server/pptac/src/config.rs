@@ -103,10 +103,11 @@ impl Default for HandConfig {
 pub enum ArmConfig {
     /// The simulated arm.
     Sim {},
-    /// A Franka Research 3 over FCI.
+    /// A Franka Research 3 over FCI; its settings in `[arm.franka]`.
     Franka {
-        /// The robot's address.
-        address: String,
+        /// Address, real-time policy, limits, frames, workspace (docs/franka.md).
+        #[schema(value_type = Object)]
+        franka: Box<pptac_franka::FrankaConfig>,
     },
 }
 
@@ -319,6 +320,7 @@ mod tests {
             port = "/dev/ttyUSB0"
             [arm]
             backend = "franka"
+            [arm.franka]
             address = "172.16.0.2"
             [cameras.index]
             backend = "v4l2"

@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 use nalgebra::Isometry3;
 use pptac_devices::{
     Arm, ArmState, DeviceError, DeviceInfo, Finger, HandBus, HandState, JOINT_COUNT, JOINTS,
-    JointVector, LabClock, TactileCamera, TactileFrame, WristPose, clamp_to_limits,
+    JointVector, LabClock, LabTime, TactileCamera, TactileFrame, WristPose, clamp_to_limits,
 };
 use tokio::sync::{broadcast, watch};
 
@@ -57,6 +57,9 @@ pub enum LoopCommand {
     SetWristTarget(Isometry3<f64>),
     /// New tick rate, Hz.
     SetRate(f64),
+    /// Start (`Some`) or stop (`None`) feeding a recorder: every new frame, every tick's state
+    /// and every event go to it without blocking (it counts what it has to drop).
+    SetRecorder(Option<Arc<pptac_recorder::RecorderHandle>>),
     /// A new sensor model (e.g. an accepted calibration), used from the next frame on. Built
     /// off the loop thread: building one takes ~0.1 s.
     SetSensorModel(Finger, Box<SensorModel>),
@@ -301,6 +304,7 @@ struct ControlLoop {
     estop: bool,
     tick: u64,
     timing: Timing,
+    recorder: Option<Arc<pptac_recorder::RecorderHandle>>,
 }
 
 impl ControlLoop {
@@ -370,6 +374,7 @@ impl ControlLoop {
             estop: !hand.torque_enabled,
             tick: 0,
             timing: Timing::new(),
+            recorder: None,
         }
     }
 
@@ -428,6 +433,7 @@ impl ControlLoop {
                 Ok(LoopCommand::SetJointGoals(goal)) => self.hold.set_joint_goals(goal),
                 Ok(LoopCommand::SetWristTarget(target)) => self.hold.set_wrist_target(target),
                 Ok(LoopCommand::SetRate(rate_hz)) => flow = Flow::NewRate(rate_hz),
+                Ok(LoopCommand::SetRecorder(recorder)) => self.recorder = recorder,
                 Ok(LoopCommand::SetSensorModel(sensor, model)) => {
                     self.pipelines[sensor.index()].set_model(*model)
                 }
@@ -438,8 +444,44 @@ impl ControlLoop {
 
     fn emit(&self, event: Option<LabEvent>) {
         if let Some(event) = event {
+            if let Some(recorder) = &self.recorder {
+                recorder.push_event(
+                    LabTime::from_secs_f64(event.time_s),
+                    event.kind,
+                    &event.detail,
+                );
+            }
             let _ = self.events.send(event);
         }
+    }
+
+    /// Hands this tick's state to the recorder, if one is running.
+    fn record_state(&self, time: LabTime) {
+        let Some(recorder) = &self.recorder else {
+            return;
+        };
+        let pose = |pose: &Isometry3<f64>| pptac_recorder::PoseSample {
+            position_m: position_of(pose),
+            orientation_wxyz: orientation_of(pose),
+        };
+        recorder.push_state(&pptac_recorder::StateSample {
+            time,
+            tick: self.tick,
+            joint_position_rad: self.hand.position_rad,
+            joint_velocity_rad_s: self.hand.velocity_rad_s,
+            joint_current_ma: self.hand.current_ma,
+            joint_goal_rad: self.goal_sent_rad,
+            wrist_pose: pose(&self.arm.wrist.world_from_wrist),
+            wrist_command: pose(&self.command.world_from_wrist_target),
+            d_tac_mm: self.tactile.map(|estimate| estimate.deformation_depth_mm),
+            p_slip: [f64::NAN; 4],
+            force_n: self.tactile.map(|estimate| estimate.force_n),
+            phase: if self.estop {
+                "estop".to_owned()
+            } else {
+                self.hold.phase()
+            },
+        });
     }
 
     fn engage_estop(&mut self) {
@@ -488,7 +530,8 @@ impl ControlLoop {
 
     fn tick_once(&mut self) {
         let now = Instant::now();
-        let time_s = self.clock.now().as_secs_f64();
+        let now_lab = self.clock.now();
+        let time_s = now_lab.as_secs_f64();
         for (index, camera) in self.devices.cameras.iter_mut().enumerate() {
             if !self.camera_health[index].should_try(now) {
                 continue;
@@ -503,6 +546,9 @@ impl ControlLoop {
                 times.push_back(frame.captured_at.as_secs_f64());
                 while times.front().is_some_and(|&first| first < time_s - 1.0) {
                     times.pop_front();
+                }
+                if let Some(recorder) = &self.recorder {
+                    recorder.push_frame(&frame);
                 }
                 self.frames[index] = Some(frame);
             }
@@ -525,6 +571,7 @@ impl ControlLoop {
                 self.arm = arm;
             }
         }
+        self.record_state(now_lab);
         if self.estop {
             return;
         }

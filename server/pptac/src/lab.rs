@@ -2,7 +2,7 @@
 
 use std::sync::Arc;
 
-use anyhow::{Context, bail};
+use anyhow::Context;
 use pptac_calibration::DepthTable;
 use pptac_devices::{Arm, Finger, HandBus, LabClock, TactileCamera};
 use pptac_sim::{PlaceholderHand, READY_POSE_RAD, SimLab, SimLabConfig, rtac_intrinsics};
@@ -72,9 +72,10 @@ pub fn build(config: &LabConfig) -> anyhow::Result<Lab> {
     };
     let arm: Box<dyn Arm> = match &config.arm {
         ArmConfig::Sim {} => Box::new(sim_lab()?.arm()),
-        ArmConfig::Franka { address } => {
-            bail!("arm: the franka backend ({address}) is not part of this build yet")
-        }
+        ArmConfig::Franka { franka } => Box::new(
+            pptac_franka::FrankaArm::open(franka)
+                .with_context(|| format!("arm: cannot open the FR3 at {}", franka.address))?,
+        ),
     };
     let mut cameras: Vec<Box<dyn TactileCamera>> = Vec::with_capacity(4);
     let mut sensor_models = Vec::with_capacity(4);

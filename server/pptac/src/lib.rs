@@ -4,10 +4,12 @@
 pub mod api;
 pub mod bench;
 pub mod cli_calibrate;
+pub mod cli_synth;
 pub mod config;
 pub mod control;
 pub mod controller;
 pub mod lab;
+pub mod recordings;
 pub mod serve;
 pub mod state;
 pub mod tactile;

@@ -1,0 +1,73 @@
+//! `pptac synth`: the policy's training data by trajectory optimisation (crate `pptac-synth`).
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::sync::Mutex;
+use std::time::Instant;
+
+/// Options of `pptac synth`.
+#[derive(Debug, clap::Args)]
+pub struct SynthArgs {
+    /// Trajectories to synthesise (100 frames each).
+    #[arg(long, default_value_t = 1000)]
+    pub count: u64,
+    /// Output folder (created; an interrupted run into the same folder resumes).
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Dataset seed: the same seed gives the same shards whatever the thread count.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Worker threads (default: one per core).
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+/// Runs the synthesis with a progress line on stderr and prints the report.
+pub fn run(args: SynthArgs) -> anyhow::Result<()> {
+    let mut config = pptac_synth::SynthConfig::new(args.count, args.out, args.seed);
+    config.threads = args.threads;
+    let last_print = Mutex::new(Instant::now());
+    let progress = |progress: pptac_synth::Progress| {
+        let Ok(mut last) = last_print.lock() else {
+            return;
+        };
+        if last.elapsed().as_secs_f64() < 0.5 && progress.done < progress.total {
+            return;
+        }
+        *last = Instant::now();
+        let percent = 100.0 * progress.done as f64 / progress.total.max(1) as f64;
+        eprint!(
+            "\r{}/{} ({percent:.1}%)  {:.0} trajectories/s  ETA {}  kept {} dropped {}   ",
+            progress.done,
+            progress.total,
+            progress.per_second,
+            format_duration(progress.eta_s),
+            progress.kept,
+            progress.dropped
+        );
+        let _ = std::io::stderr().flush();
+    };
+    let report = pptac_synth::run_synthesis(config, &progress)?;
+    eprintln!();
+    println!("{report}");
+    Ok(())
+}
+
+/// Runs `pptac bench synth` and prints its figures.
+pub fn bench(trajectories: Option<u64>, threads: Option<usize>) -> anyhow::Result<()> {
+    let mut config = pptac_synth::BenchConfig::default();
+    if let Some(trajectories) = trajectories {
+        config.trajectories = trajectories;
+    }
+    config.threads = threads;
+    println!("{}", pptac_synth::bench(&config)?);
+    Ok(())
+}
+
+fn format_duration(seconds: f64) -> String {
+    if !seconds.is_finite() {
+        return "?".to_owned();
+    }
+    let seconds = seconds.max(0.0).round() as u64;
+    format!("{}m{:02}s", seconds / 60, seconds % 60)
+}
