@@ -72,6 +72,7 @@ pub fn start_lab(
         events: Arc::new(Mutex::new(VecDeque::new())),
         started: Instant::now(),
         wizard: Arc::new(crate::wizard::Wizard::new(&data_dir)),
+        recordings: Arc::new(crate::recordings::Recordings::new(&data_dir)),
         data_dir: Arc::new(data_dir),
     };
     Ok(RunningLab { state, loop_thread })

@@ -6,6 +6,7 @@
 mod auth;
 mod calibration;
 mod error;
+mod recordings;
 mod routes;
 mod sim;
 mod ws;
@@ -51,6 +52,8 @@ pub struct AppState {
     pub data_dir: Arc<PathBuf>,
     /// The calibration wizard's sessions and calibration store (in the data folder).
     pub wizard: Arc<crate::wizard::Wizard>,
+    /// The recordings in the data folder and the running recorder.
+    pub recordings: Arc<crate::recordings::Recordings>,
 }
 
 impl AppState {
@@ -117,7 +120,11 @@ pub fn router(state: AppState, static_dir: Option<PathBuf>) -> (Router, utoipa::
         .routes(routes!(calibration::get_session))
         .routes(routes!(calibration::overlay_png))
         .routes(routes!(calibration::capture_png))
-        .routes(routes!(calibration::list_calibrations));
+        .routes(routes!(calibration::list_calibrations))
+        .routes(routes!(recordings::list_recordings))
+        .routes(routes!(recordings::get_recording))
+        .routes(routes!(recordings::frame_png))
+        .routes(routes!(recordings::get_labels));
     let protected = OpenApiRouter::new()
         .routes(routes!(routes::put_config))
         .routes(routes!(routes::release_estop))
@@ -133,6 +140,10 @@ pub fn router(state: AppState, static_dir: Option<PathBuf>) -> (Router, utoipa::
         .routes(routes!(calibration::solve))
         .routes(routes!(calibration::accept))
         .routes(routes!(calibration::activate))
+        .routes(routes!(recordings::start_recording))
+        .routes(routes!(recordings::stop_recording))
+        .routes(routes!(recordings::close_recording))
+        .routes(routes!(recordings::put_labels))
         .route_layer(axum::middleware::from_fn_with_state(
             state.clone(),
             auth::require_token,

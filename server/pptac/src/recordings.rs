@@ -1,0 +1,378 @@
+//! The recordings of the data folder (`<data>/recordings/<id>`): the one recorder that may
+//! run, the control loop it is fed from, and a cache of opened [`Recording`]s.
+//!
+//! A recording is started by handing a [`RecorderHandle`] to the loop
+//! ([`LoopCommand::SetRecorder`]); stopping takes it back (the loop drops its clone at its
+//! next tick) and then calls [`RecorderHandle::stop`], which drains and finalises.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::{Duration, Instant};
+
+use pptac_devices::{Finger, LabTime};
+use pptac_recorder::{
+    Manifest, Recorder, RecorderError, RecorderHandle, RecorderStats, Recording, RecordingMeta,
+    RecordingStatus, RecordingSummary, StreamSelection,
+};
+
+use crate::control::{LoopCommand, LoopHandle};
+
+/// How long `stop` waits for the loop to give the recorder back.
+const LOOP_RELEASE_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// Why a registry operation failed.
+#[derive(Debug, thiserror::Error)]
+pub enum RecordingsError {
+    /// No recording with that id.
+    #[error("no recording `{0}`")]
+    NotFound(String),
+    /// Not possible now (one is already running, this one is not running, ...).
+    #[error("{0}")]
+    Conflict(String),
+    /// A malformed id, name or value.
+    #[error("{0}")]
+    BadRequest(String),
+    /// The recorder failed.
+    #[error(transparent)]
+    Recorder(#[from] RecorderError),
+}
+
+/// What starts a recording.
+#[derive(Debug, Clone)]
+pub struct StartRequest {
+    /// Human-readable name; also the tail of the id.
+    pub name: String,
+    /// LeRobot task of the first episode.
+    pub task: String,
+    /// Streams to record.
+    pub streams: StreamSelection,
+    /// Nominal state rate, Hz (the control loop's rate).
+    pub fps: u32,
+    /// Lab time the episode's timestamps count from.
+    pub start_time: LabTime,
+}
+
+struct Active {
+    id: String,
+    handle: Arc<RecorderHandle>,
+}
+
+/// The data folder's recordings.
+pub struct Recordings {
+    root: PathBuf,
+    active: Mutex<Option<Active>>,
+    /// Opened finished recordings by id (a live one is reopened on every read instead).
+    cache: Mutex<HashMap<String, Recording>>,
+}
+
+impl Recordings {
+    /// The registry of `<data_dir>/recordings`. Opens every recording once, so that those
+    /// left `recording` by a crash are marked `incomplete` (see [`Recording::open`]).
+    pub fn new(data_dir: &Path) -> Self {
+        let root = data_dir.join("recordings");
+        let registry = Self {
+            root,
+            active: Mutex::new(None),
+            cache: Mutex::new(HashMap::new()),
+        };
+        if let Ok(manifests) = Recording::list(&registry.root) {
+            for manifest in manifests {
+                match Recording::open(&registry.root.join(&manifest.id)) {
+                    Ok(recording) => {
+                        if manifest.status != recording.status() {
+                            tracing::warn!(
+                                "recording {} was interrupted: now {}",
+                                manifest.id,
+                                recording.status()
+                            );
+                        }
+                    }
+                    Err(error) => tracing::warn!("recording {}: {error}", manifest.id),
+                }
+            }
+        }
+        registry
+    }
+
+    /// The folder holding the recordings.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// Folder of recording `id`, after checking the id is one path component.
+    pub fn dir(&self, id: &str) -> Result<PathBuf, RecordingsError> {
+        if !valid_id(id) {
+            return Err(RecordingsError::BadRequest(format!(
+                "bad recording id `{id}`: letters, digits, `-`, `_`, `.` only"
+            )));
+        }
+        Ok(self.root.join(id))
+    }
+
+    /// Id of the running recording, if any.
+    pub fn active_id(&self) -> Option<String> {
+        self.lock_active().as_ref().map(|active| active.id.clone())
+    }
+
+    /// Live figures of recording `id` while it runs.
+    pub fn live_stats(&self, id: &str) -> Option<RecorderStats> {
+        self.lock_active()
+            .as_ref()
+            .filter(|active| active.id == id)
+            .map(|active| active.handle.stats())
+    }
+
+    /// Starts a recording and hands it to the control loop. One at a time.
+    pub fn start(
+        &self,
+        request: StartRequest,
+        lab: &LoopHandle,
+        started_at_iso: &str,
+    ) -> Result<Manifest, RecordingsError> {
+        let mut active = self.lock_active();
+        if let Some(running) = active.as_ref() {
+            return Err(RecordingsError::Conflict(format!(
+                "recording `{}` is running; stop it first",
+                running.id
+            )));
+        }
+        let slug = slugify(&request.name);
+        if slug.is_empty() {
+            return Err(RecordingsError::BadRequest(
+                "name must contain a letter or digit".to_owned(),
+            ));
+        }
+        let stamp: String = started_at_iso
+            .chars()
+            .take(19)
+            .map(|c| if c == ':' { '-' } else { c })
+            .collect();
+        let base = format!("{stamp}-{slug}");
+        let mut id = base.clone();
+        let mut suffix = 2;
+        while self.root.join(&id).exists() {
+            id = format!("{base}-{suffix}");
+            suffix += 1;
+        }
+        std::fs::create_dir_all(&self.root).map_err(|source| RecorderError::Io {
+            path: self.root.clone(),
+            source,
+        })?;
+        let mut meta = RecordingMeta::new(
+            &id,
+            &request.task,
+            request.fps,
+            started_at_iso,
+            request.start_time,
+        );
+        meta.name = request.name;
+        meta.streams = request.streams;
+        let dir = self.root.join(&id);
+        let handle = Arc::new(Recorder::start(&dir, meta)?);
+        if !lab.send(LoopCommand::SetRecorder(Some(handle.clone()))) {
+            // Stopping here finalises the empty recording rather than leaving it dangling.
+            drop(Arc::try_unwrap(handle).map(RecorderHandle::stop));
+            return Err(RecordingsError::Conflict(
+                "the control loop has stopped".to_owned(),
+            ));
+        }
+        *active = Some(Active {
+            id: id.clone(),
+            handle,
+        });
+        drop(active);
+        Ok(Manifest::read(&dir)?)
+    }
+
+    /// Stops recording `id`: takes it back from the loop, drains, finalises. Blocks for up
+    /// to the time the queues take to drain (call it off the async runtime).
+    pub fn stop(&self, id: &str, lab: &LoopHandle) -> Result<RecordingSummary, RecordingsError> {
+        let mut active = self.lock_active();
+        match active.as_ref() {
+            Some(running) if running.id == id => {}
+            _ => {
+                self.dir(id)?;
+                return Err(if self.root.join(id).join("recording.json").is_file() {
+                    RecordingsError::Conflict(format!("recording `{id}` is not running"))
+                } else {
+                    RecordingsError::NotFound(id.to_owned())
+                });
+            }
+        }
+        let Some(Active { handle, .. }) = active.take() else {
+            return Err(RecordingsError::NotFound(id.to_owned()));
+        };
+        lab.send(LoopCommand::SetRecorder(None));
+        let mut handle = handle;
+        let deadline = Instant::now() + LOOP_RELEASE_TIMEOUT;
+        let handle = loop {
+            match Arc::try_unwrap(handle) {
+                Ok(handle) => break handle,
+                Err(shared) if Instant::now() < deadline => {
+                    handle = shared;
+                    std::thread::sleep(Duration::from_millis(2));
+                }
+                Err(shared) => {
+                    // The loop did not let go (stopped mid-tick?): keep it registered.
+                    *active = Some(Active {
+                        id: id.to_owned(),
+                        handle: shared,
+                    });
+                    return Err(RecordingsError::Conflict(
+                        "the control loop did not release the recorder".to_owned(),
+                    ));
+                }
+            }
+        };
+        drop(active);
+        let summary = handle.stop()?;
+        self.forget(id);
+        Ok(summary)
+    }
+
+    /// Manifests of every recording, sorted by id.
+    pub fn list(&self) -> Result<Vec<Manifest>, RecordingsError> {
+        Ok(Recording::list(&self.root)?)
+    }
+
+    /// Opens recording `id` (from the cache unless it is being written).
+    pub fn open(&self, id: &str) -> Result<Recording, RecordingsError> {
+        let dir = self.dir(id)?;
+        if !dir.join("recording.json").is_file() {
+            return Err(RecordingsError::NotFound(id.to_owned()));
+        }
+        if self.active_id().as_deref() == Some(id) {
+            return Ok(Recording::open(&dir)?);
+        }
+        let mut cache = self.cache.lock().unwrap_or_else(PoisonError::into_inner);
+        if let Some(recording) = cache.get(id) {
+            return Ok(recording.clone());
+        }
+        let recording = Recording::open(&dir)?;
+        if recording.status() != RecordingStatus::Recording {
+            cache.insert(id.to_owned(), recording.clone());
+        }
+        Ok(recording)
+    }
+
+    /// Finalises an interrupted recording as it is.
+    pub fn close(&self, id: &str) -> Result<Recording, RecordingsError> {
+        let dir = self.dir(id)?;
+        if !dir.join("recording.json").is_file() {
+            return Err(RecordingsError::NotFound(id.to_owned()));
+        }
+        if self.active_id().as_deref() == Some(id) {
+            return Err(RecordingsError::Conflict(format!(
+                "recording `{id}` is running; stop it instead"
+            )));
+        }
+        self.forget(id);
+        Ok(Recording::close(&dir)?)
+    }
+
+    /// Replaces the slip labels of one sensor, after checking every frame number.
+    pub fn set_labels(
+        &self,
+        id: &str,
+        sensor: Finger,
+        labels: Vec<(u64, bool)>,
+    ) -> Result<Vec<(u64, bool)>, RecordingsError> {
+        let recording = self.open(id)?;
+        if !recording.manifest().streams.has_sensor(sensor) {
+            return Err(RecordingsError::BadRequest(format!(
+                "sensor {sensor} is not part of recording `{id}`"
+            )));
+        }
+        let count = recording.frame_count(sensor);
+        if let Some((index, _)) = labels.iter().find(|(index, _)| *index >= count) {
+            return Err(RecordingsError::BadRequest(format!(
+                "labels: frame_index {index} out of range: {sensor} has {count} frames"
+            )));
+        }
+        recording.set_labels(sensor, labels)?;
+        Ok(recording.labels(sensor)?)
+    }
+
+    fn forget(&self, id: &str) {
+        self.cache
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .remove(id);
+    }
+
+    fn lock_active(&self) -> std::sync::MutexGuard<'_, Option<Active>> {
+        self.active.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+}
+
+fn valid_id(id: &str) -> bool {
+    !id.is_empty()
+        && id != "."
+        && id != ".."
+        && id
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
+}
+
+/// Lower-case letters, digits and single dashes, at most 40 characters.
+fn slugify(name: &str) -> String {
+    let mut slug = String::new();
+    for c in name.chars() {
+        if c.is_ascii_alphanumeric() {
+            slug.push(c.to_ascii_lowercase());
+        } else if !slug.is_empty() && !slug.ends_with('-') {
+            slug.push('-');
+        }
+        if slug.len() >= 40 {
+            break;
+        }
+    }
+    slug.trim_end_matches('-').to_owned()
+}
+
+/// Now as ISO 8601 UTC (`2026-12-13T16:40:00Z`), from the system clock.
+pub fn now_iso() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    let days = i64::try_from(secs / 86_400).unwrap_or(0);
+    let rem = secs % 86_400;
+    // Howard Hinnant's days-to-civil.
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!(
+        "{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}Z",
+        rem / 3600,
+        rem % 3600 / 60,
+        rem % 60
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn slugs_and_ids() {
+        assert_eq!(slugify("Pinch & lift, take 2!"), "pinch-lift-take-2");
+        assert!(valid_id("2026-12-13T16-40-00-pinch"));
+        assert!(!valid_id("../etc"));
+        assert!(!valid_id(".."));
+    }
+
+    #[test]
+    fn iso_time_is_well_formed() {
+        let now = now_iso();
+        assert_eq!(now.len(), 20, "{now}");
+        assert!(now.starts_with("20"), "{now}");
+        assert!(now.ends_with('Z'));
+    }
+}
