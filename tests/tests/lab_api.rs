@@ -18,7 +18,7 @@ async fn state_changes_as_the_sim_runs() {
     // The sim powers up flat and homes to its ready pose: the fingers are moving.
     let moved = lab
         .wait_for("homing", Duration::from_secs(5), |state| {
-            joint(state, "index_mcp") > 0.7
+            joint(state, "index_mcp") > 0.65
         })
         .await;
     assert!(joint(&moved, "index_mcp") > joint(&first, "index_mcp"));
@@ -37,7 +37,7 @@ async fn state_changes_as_the_sim_runs() {
 async fn estop_stops_motion_and_release_resumes_it() {
     let lab = LabServer::start(&[]);
     lab.wait_for("homing", Duration::from_secs(5), |state| {
-        joint(state, "index_mcp") > 0.79
+        joint(state, "index_mcp") > 0.69
     })
     .await;
     let (status, _) = lab

@@ -5,7 +5,7 @@ use std::sync::Arc;
 use anyhow::Context;
 use pptac_calibration::DepthTable;
 use pptac_devices::{Arm, Finger, HandBus, LabClock, TactileCamera};
-use pptac_sim::{PlaceholderHand, READY_POSE_RAD, SimLab, SimLabConfig, rtac_intrinsics};
+use pptac_sim::{READY_POSE_RAD, SimLab, SimLabConfig, UrdfHand, rtac_intrinsics};
 
 use crate::config::{ArmConfig, CameraConfig, HandConfig, LabConfig};
 use crate::control::LabDevices;
@@ -40,6 +40,9 @@ pub fn build(config: &LabConfig) -> anyhow::Result<Lab> {
             .in_sensor_order()
             .iter()
             .any(|camera| **camera == CameraConfig::Sim {});
+    // The simulated domes are posed by the hand's URDF, the same kinematics as everywhere else.
+    let kinematics: Arc<dyn pptac_sim::FingertipKinematics> =
+        Arc::new(UrdfHand::pptac().context("hand kinematics from the URDF")?);
     let sim = needs_sim.then(|| {
         let sim_config = SimLabConfig {
             terrain: config.sim.terrain.clone(),
@@ -48,11 +51,7 @@ pub fn build(config: &LabConfig) -> anyhow::Result<Lab> {
             camera_rate_hz: config.sim.camera_rate_hz,
             ..SimLabConfig::default()
         };
-        Arc::new(SimLab::new(
-            &sim_config,
-            clock.clone(),
-            Arc::new(PlaceholderHand::default()),
-        ))
+        Arc::new(SimLab::new(&sim_config, clock.clone(), kinematics.clone()))
     });
     let sim_lab = || {
         sim.as_ref()
@@ -112,6 +111,33 @@ pub fn build(config: &LabConfig) -> anyhow::Result<Lab> {
                 })?;
                 cameras.push(Box::new(camera));
                 sensor_models.push(Some(real_default_model(finger)?));
+            }
+            CameraConfig::Replay { replay } => {
+                let dir = std::path::Path::new(&replay.recording);
+                let recording = pptac_recorder::Recording::open(dir).with_context(|| {
+                    format!("camera {finger}: cannot open recording {}", dir.display())
+                })?;
+                let camera = pptac_recorder::ReplayCamera::new(
+                    &recording,
+                    finger,
+                    replay.episode,
+                    clock.clone(),
+                    clock.now(),
+                )
+                .with_context(|| format!("camera {finger}: cannot replay {}", dir.display()))?
+                .looping(replay.looping);
+                cameras.push(Box::new(camera));
+                // Frames recorded on the sim read back with the sim's model when there is one.
+                let model = match &sim {
+                    Some(sim) => SensorModel::default_rtac(
+                        sim.optics(finger).intrinsics(),
+                        &sim.optics(finger).params().nominal_depth_table(),
+                        DEFAULT_FORCE_N_PER_MM,
+                    )
+                    .with_context(|| format!("camera {finger}: default sensor model"))?,
+                    None => real_default_model(finger)?,
+                };
+                sensor_models.push(Some(model));
             }
         }
     }

@@ -13,16 +13,18 @@ mod hand_model;
 mod lab;
 mod material;
 mod optics;
+mod stamps;
 mod terrain;
 mod world;
 
 pub use devices::{SharedWorld, SimArm, SimCamera, SimFaults, SimHand, WorldHandle, render_sensor};
-pub use hand_model::{FingertipKinematics, PlaceholderHand};
+pub use hand_model::{FingertipKinematics, PlaceholderHand, UrdfHand};
 pub use lab::{JIG_PIN_RADIUS_MM, SimLab, SimLabConfig, rtac_intrinsics};
 pub use material::{Material, MaterialProperties, SheetSpec};
 pub use optics::{IndentationField, NoiseTable, OpticsParams, SensorOptics};
+pub use stamps::{HeightMap, Stamp};
 pub use terrain::{BOOK_HEIGHT_M, Terrain, TerrainSpec};
 pub use world::{
-    DomeContact, DomeSamples, Indenter, MAX_INDENTATION_MM, PHYSICS_STEP_NS, READY_POSE_RAD,
-    SimWorld, home_wrist_pose,
+    DomeContact, DomeSamples, HOME_CLEARANCE_M, Indenter, MAX_INDENTATION_MM, PHYSICS_STEP_NS,
+    READY_POSE_RAD, SimWorld, home_wrist_pose,
 };

@@ -2,7 +2,7 @@
 
 use std::sync::Arc;
 
-use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Point3, Translation3, Vector3};
 use pptac_devices::{ArmFault, Finger, JOINT_COUNT, JOINTS, JointVector, LabTime, clamp_to_limits};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -86,6 +86,8 @@ pub enum Indenter {
         /// Ball radius, mm.
         radius_mm: f64,
     },
+    /// A rigid stamp with a relief (text, a star, a sheet's edge), see [`crate::Stamp`].
+    Stamp(Box<crate::stamps::Stamp>),
 }
 
 impl Indenter {
@@ -121,6 +123,7 @@ impl Indenter {
                 // The ball surface nearest the dome, measured inward from the surface point.
                 (-(along - (radius_sq - lateral_sq).sqrt())).max(0.0)
             }
+            Indenter::Stamp(stamp) => stamp.indentation_mm(surface_sensor_mm, normal),
         }
     }
 }
@@ -193,16 +196,33 @@ pub struct SimWorld {
     rng: ChaCha8Rng,
 }
 
-/// Ready pose of the hand: fingers curled so the domes face the table.
+/// Ready pose of the hand: fingers bent so that their domes face the table, the thumb turned
+/// under the palm opposite the index finger (the synthesis crate's nominal pinch start).
 pub const READY_POSE_RAD: JointVector = [
-    0.0, 0.8, 0.6, 0.4, 0.0, 0.8, 0.6, 0.4, 0.0, 0.8, 0.6, 0.4, 0.4, 0.9, 0.5, 0.4,
+    0.0, 0.7, 0.7, 0.3, 0.0, 0.7, 0.7, 0.3, 0.0, 0.7, 0.7, 0.3, 1.0, 1.5, 0.5, 0.5,
 ];
 
-/// Wrist pose at start: above the sheet, hand level, domes about a centimetre over the table.
-pub fn home_wrist_pose() -> Isometry3<f64> {
+/// Gap between the lowest dome and the table at the home pose, metres.
+pub const HOME_CLEARANCE_M: f64 = 0.03;
+
+/// Wrist pose at start: hand level in the ready pose, its domes centred over the world origin
+/// (the sheet's centre by default) and [`HOME_CLEARANCE_M`] above the table.
+pub fn home_wrist_pose(kinematics: &dyn FingertipKinematics, dome: &DomeSamples) -> Isometry3<f64> {
+    let rotation = kinematics.level_wrist_rotation();
+    let at_origin = Isometry3::from_parts(Translation3::identity(), rotation);
+    let sensors = kinematics.world_from_sensors(&at_origin, &READY_POSE_RAD);
+    let mut centroid = Vector3::zeros();
+    let mut lowest_m = f64::INFINITY;
+    for world_from_sensor in &sensors {
+        centroid += world_from_sensor.translation.vector / 4.0;
+        for point in &dome.points_sensor_mm {
+            let world = world_from_sensor * Point3::from(point.coords * 1e-3);
+            lowest_m = lowest_m.min(world.z);
+        }
+    }
     Isometry3::from_parts(
-        Translation3::new(-0.08, 0.0, 0.135),
-        UnitQuaternion::identity(),
+        Translation3::new(-centroid.x, -centroid.y, HOME_CLEARANCE_M - lowest_m),
+        rotation,
     )
 }
 
@@ -216,7 +236,7 @@ impl SimWorld {
         dome: DomeSamples,
         seed: u64,
     ) -> Self {
-        let home = home_wrist_pose();
+        let home = home_wrist_pose(kinematics.as_ref(), &dome);
         let position_rad = clamp_to_limits(&[0.0; JOINT_COUNT]);
         let mut world = Self {
             time: LabTime(0),
