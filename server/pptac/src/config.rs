@@ -156,6 +156,31 @@ pub enum CameraConfig {
         #[schema(value_type = Object)]
         png_folder: pptac_v4l2::PngFolderConfig,
     },
+    /// One sensor of a recorded session replayed as a camera; settings in
+    /// `[cameras.<sensor>.replay]`.
+    Replay {
+        /// Recording, episode, looping.
+        #[schema(value_type = Object)]
+        replay: ReplayConfig,
+    },
+}
+
+/// A recorded session replayed as a camera (`backend = "replay"`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReplayConfig {
+    /// Recording id (in the data folder's `recordings/`) or a recording folder.
+    pub recording: String,
+    /// Episode to replay.
+    #[serde(default)]
+    pub episode: u64,
+    /// Start over after the last frame.
+    #[serde(default = "replay_loops")]
+    pub looping: bool,
+}
+
+fn replay_loops() -> bool {
+    true
 }
 
 impl Default for CameraConfig {

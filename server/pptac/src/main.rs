@@ -40,6 +40,18 @@ enum Command {
     },
     /// Calibrate one R-Tac sensor from pin-jig captures (and an optional ball press).
     Calibrate(cli_calibrate::CalibrateArgs),
+    /// Write a recording as a self-contained dataset folder for sharing.
+    Export {
+        /// Recording id (in the data folder's `recordings/`) or a recording folder.
+        #[arg(long, value_name = "ID|DIR")]
+        recording: String,
+        /// Data folder (default as for `serve`).
+        #[arg(long, value_name = "DIR")]
+        data: Option<PathBuf>,
+        /// Output folder: new or empty.
+        #[arg(long, value_name = "DIR")]
+        out: PathBuf,
+    },
     /// Reconstruct depth and normals of frames with a calibration file.
     Reconstruct(cli_calibrate::ReconstructArgs),
 }
@@ -86,6 +98,11 @@ fn main() -> std::process::ExitCode {
         Command::Bench { what } => bench::run(what),
         Command::Calibrate(args) => cli_calibrate::run_calibrate(&args),
         Command::Reconstruct(args) => cli_calibrate::run_reconstruct(&args),
+        Command::Export {
+            recording,
+            data,
+            out,
+        } => pptac::recordings::export(&recording, data, &out),
         Command::DxlEmulator { link, baud, ids } => run_dxl_emulator(link, baud, &ids),
     };
     match result {

@@ -331,6 +331,65 @@ fn slugify(name: &str) -> String {
     slug.trim_end_matches('-').to_owned()
 }
 
+/// The folder of a recording named by id (in `<data>/recordings`) or by path.
+pub fn resolve(recording: &str, data_dir: &Path) -> PathBuf {
+    let as_path = Path::new(recording);
+    if !valid_id(recording) || as_path.join("recording.json").is_file() {
+        return as_path.to_path_buf();
+    }
+    data_dir.join("recordings").join(recording)
+}
+
+/// The config with every `replay` camera's recording id turned into its folder.
+pub fn with_replay_paths(
+    config: &crate::config::LabConfig,
+    data_dir: &Path,
+) -> crate::config::LabConfig {
+    use crate::config::CameraConfig;
+    let mut resolved = config.clone();
+    let cameras = &mut resolved.cameras;
+    for camera in [
+        &mut cameras.thumb,
+        &mut cameras.index,
+        &mut cameras.middle,
+        &mut cameras.ring,
+    ] {
+        if let CameraConfig::Replay { replay } = camera {
+            replay.recording = resolve(&replay.recording, data_dir)
+                .to_string_lossy()
+                .into_owned();
+        }
+    }
+    resolved
+}
+
+/// `pptac export`: writes a self-contained copy of a recording into `out`.
+pub fn export(recording: &str, data_dir: Option<PathBuf>, out: &Path) -> anyhow::Result<()> {
+    use anyhow::Context;
+    let data_dir = data_dir.unwrap_or_else(crate::serve::default_data_dir);
+    let dir = resolve(recording, &data_dir);
+    let opened = Recording::open(&dir)
+        .with_context(|| format!("cannot open recording {}", dir.display()))?;
+    opened
+        .export(out)
+        .with_context(|| format!("cannot export to {}", out.display()))?;
+    let manifest = opened.manifest();
+    println!(
+        "exported {} ({}, {} state rows, frames {}) to {}",
+        manifest.id,
+        manifest.status,
+        opened.state_count(),
+        Finger::ALL
+            .iter()
+            .filter(|sensor| manifest.streams.has_sensor(**sensor))
+            .map(|sensor| format!("{sensor} {}", opened.frame_count(*sensor)))
+            .collect::<Vec<_>>()
+            .join(", "),
+        out.display()
+    );
+    Ok(())
+}
+
 /// Now as ISO 8601 UTC (`2026-12-13T16:40:00Z`), from the system clock.
 pub fn now_iso() -> String {
     let secs = std::time::SystemTime::now()

@@ -59,7 +59,7 @@ pub fn start_lab(
     token: String,
     data_dir: PathBuf,
 ) -> anyhow::Result<RunningLab> {
-    let mut lab = lab::build(&config)?;
+    let mut lab = lab::build(&crate::recordings::with_replay_paths(&config, &data_dir))?;
     // Sensors start on their active calibration from the data folder, when they have one.
     crate::wizard::load_active_models(&data_dir, &mut lab.devices.sensor_models);
     let (handle, loop_thread) = control::spawn(lab.devices, lab.clock, config.control_loop.rate_hz)
