@@ -131,8 +131,15 @@ async fn a_recording_of_the_sim_reads_back_over_the_api() {
     // ~5 s at 120 Hz loop and the sim's camera rate.
     assert!(state_rows > 200, "{summary}");
     assert!(thumb_frames > 20, "{summary}");
-    assert_eq!(committed(&summary, "middle"), 0, "middle not recorded: {summary}");
-    assert!(summary["stats"]["streams"].get("middle").is_none(), "{summary}");
+    assert_eq!(
+        committed(&summary, "middle"),
+        0,
+        "middle not recorded: {summary}"
+    );
+    assert!(
+        summary["stats"]["streams"].get("middle").is_none(),
+        "{summary}"
+    );
 
     let (status, list) = lab.get("/api/recordings").await;
     assert_eq!(status, 200);
