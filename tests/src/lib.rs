@@ -73,7 +73,11 @@ pub struct LabServer {
 impl LabServer {
     /// Starts the simulated lab with `extra_args` after `serve --port 0 --data DIR`.
     pub fn start(extra_args: &[&str]) -> Self {
-        let data = TempDir::new("data");
+        Self::start_with_data(TempDir::new("data"), extra_args)
+    }
+
+    /// Like [`LabServer::start`], on an existing data folder (e.g. one a stopped server left).
+    pub fn start_with_data(data: TempDir, extra_args: &[&str]) -> Self {
         let mut child = Command::new(pptac_binary())
             .args(["serve", "--port", "0", "--data"])
             .arg(data.path())
@@ -189,6 +193,15 @@ impl LabServer {
     /// `ws://127.0.0.1:PORT`.
     pub fn ws_url(&self) -> String {
         self.url.replacen("http://", "ws://", 1)
+    }
+}
+
+impl LabServer {
+    /// Kills the server and hands back its data folder (for a restart on the same folder).
+    pub fn stop(mut self) -> TempDir {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+        std::mem::replace(&mut self.data, TempDir(PathBuf::new()))
     }
 }
 

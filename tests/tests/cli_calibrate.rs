@@ -1,6 +1,8 @@
 //! Black-box tests of `pptac calibrate` and `pptac reconstruct`: the real R-Tac captures
 //! (when `PPTAC_RTAC_DATASET` names the dataset folder) and bad inputs written here.
 
+#![allow(clippy::unwrap_used)]
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
