@@ -38,6 +38,8 @@ enum Command {
         #[command(subcommand)]
         what: bench::BenchCommand,
     },
+    /// Synthesise grasp motions by trajectory optimisation (the policy's training data).
+    Synth(pptac::cli_synth::SynthArgs),
     /// Calibrate one R-Tac sensor from pin-jig captures (and an optional ball press).
     Calibrate(cli_calibrate::CalibrateArgs),
     /// Write a recording as a self-contained dataset folder for sharing.
@@ -96,6 +98,7 @@ fn main() -> std::process::ExitCode {
             static_dir: args.static_dir,
         }),
         Command::Bench { what } => bench::run(what),
+        Command::Synth(args) => pptac::cli_synth::run(args),
         Command::Calibrate(args) => cli_calibrate::run_calibrate(&args),
         Command::Reconstruct(args) => cli_calibrate::run_reconstruct(&args),
         Command::Export {
