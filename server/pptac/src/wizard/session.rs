@@ -239,6 +239,8 @@ pub struct SessionSettings {
 const MIN_BALL_AREA_PX: usize = 150;
 /// A ball contact reaching past this share of the dome disc radius is at the rim.
 const BALL_RIM_FRACTION: f64 = 0.85;
+/// A lit dome is at least this bright at its centre, grey level.
+const MIN_DOME_LEVEL: u8 = 40;
 /// Gap (px) for "found a pin near hole 9, expected 8".
 const WRONG_HOLE_GAP_PX: f64 = 8.0;
 
@@ -409,11 +411,28 @@ pub fn judge_reference(image: &GrayImage) -> Verdict {
     let region = *detector.region();
     let saturated = image.as_raw().iter().filter(|p| **p == 255).count() as f64
         / image.as_raw().len().max(1) as f64;
-    let error = if region.radius_px < 60.0 || !region.radius_px.is_finite() {
+    // The median grey level about the disc's centre: a dark frame (LED off, lens cap) would
+    // otherwise pass as one large, dim disc.
+    let (w, h) = image.dimensions();
+    let (cu, cv) = (
+        region.centre_u_px.clamp(0.0, f64::from(w - 1)) as u32,
+        region.centre_v_px.clamp(0.0, f64::from(h - 1)) as u32,
+    );
+    let mut central: Vec<u8> = (cv.saturating_sub(10)..(cv + 11).min(h))
+        .flat_map(|v| (cu.saturating_sub(10)..(cu + 11).min(w)).map(move |u| (u, v)))
+        .map(|(u, v)| image.get_pixel(u, v)[0])
+        .collect();
+    central.sort_unstable();
+    let centre_level = central.get(central.len() / 2).copied().unwrap_or(0);
+    let error = if region.radius_px < 60.0
+        || !region.radius_px.is_finite()
+        || centre_level < MIN_DOME_LEVEL
+    {
         Some(StepError {
             kind: "no_dome".into(),
             message: format!(
-                "ref.png: no lit dome found (bright disc of {:.0} px radius): is the sensor's LED on?",
+                "ref.png: no lit dome found (disc of {:.0} px radius, grey level {centre_level} at \
+                 its centre): is the sensor's LED on?",
                 region.radius_px
             ),
         })
@@ -600,17 +619,7 @@ pub fn judge_ball(detector: &ImprintDetector, image: &GrayImage, ball_radius_mm:
             found,
         );
     }
-    if largest.area_px < MIN_BALL_AREA_PX {
-        return fail(
-            "ball_too_small",
-            format!(
-                "ball.png: the ball's contact is only {} px (at least {MIN_BALL_AREA_PX}): press \
-                 the {ball_radius_mm} mm ball deeper (about 1 mm)",
-                largest.area_px
-            ),
-            found,
-        );
-    }
+    // The rim first: a press there is partly hidden and also looks small.
     let region = detector.region();
     let reach_px = region.radial_distance_px(largest.u, largest.v)
         + (largest.area_px as f64 / std::f64::consts::PI).sqrt();
@@ -621,6 +630,17 @@ pub fn judge_ball(detector: &ImprintDetector, image: &GrayImage, ball_radius_mm:
                 "ball.png: the contact at ({:.0}, {:.0}) px reaches the dome's rim: press the \
                  ball nearer the centre",
                 largest.u, largest.v
+            ),
+            found,
+        );
+    }
+    if largest.area_px < MIN_BALL_AREA_PX {
+        return fail(
+            "ball_too_small",
+            format!(
+                "ball.png: the ball's contact is only {} px (at least {MIN_BALL_AREA_PX}): press \
+                 the {ball_radius_mm} mm ball deeper (about 1 mm)",
+                largest.area_px
             ),
             found,
         );
@@ -705,4 +725,100 @@ pub fn residual_tables(report: &CalibrationReport) -> (Vec<PinResidual>, Vec<Hol
         })
         .collect();
     (pins, holes)
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use nalgebra::{Point3, Vector3};
+    use pptac_devices::{Finger, LabClock};
+    use pptac_sim::{Indenter, SimLab, SimLabConfig, render_sensor};
+
+    use super::*;
+
+    fn lab() -> SimLab {
+        SimLab::new(
+            &SimLabConfig::default(),
+            Arc::new(LabClock::stepped()),
+            Arc::new(pptac_sim::PlaceholderHand::default()),
+        )
+    }
+
+    fn frame(lab: &SimLab, indenter: Option<Indenter>, seed: u64) -> GrayImage {
+        lab.set_indenter(Finger::Index, indenter);
+        let shared = lab.world().lock().unwrap();
+        let pixels = render_sensor(
+            &shared.world,
+            Finger::Index,
+            lab.optics(Finger::Index),
+            seed,
+        );
+        GrayImage::from_raw(640, 480, pixels).unwrap()
+    }
+
+    /// A ball of `radius_mm` pressed `depth_mm` at `polar_deg` from the apex.
+    fn ball(radius_mm: f64, polar_deg: f64, depth_mm: f64) -> Indenter {
+        let dome = AnalyticDome::rtac_default();
+        let p = polar_deg.to_radians();
+        let outward = Vector3::new(p.sin(), 0.0, p.cos());
+        let surface = Point3::new(0.0, 0.0, dome.centre_z_mm) + outward * dome.radial_semi_axis_mm;
+        Indenter::Ball {
+            centre_sensor_mm: surface + outward * (radius_mm - depth_mm),
+            radius_mm,
+        }
+    }
+
+    #[test]
+    fn ball_verdicts_name_what_to_fix() {
+        let lab = lab();
+        let reference = frame(&lab, None, 1);
+        let detector = ImprintDetector::new(&reference, ImprintDetectorConfig::default());
+        let kind = |image: &GrayImage| {
+            let verdict = judge_ball(&detector, image, 3.5);
+            verdict.error.map(|e| e.kind)
+        };
+        assert_eq!(kind(&frame(&lab, Some(ball(3.5, 3.0, 1.0)), 2)), None);
+        assert_eq!(
+            kind(&frame(&lab, None, 3)).as_deref(),
+            Some("no_contact"),
+            "nothing pressed"
+        );
+        assert_eq!(
+            kind(&frame(&lab, Some(ball(1.0, 0.0, 0.35)), 4)).as_deref(),
+            Some("ball_too_small")
+        );
+        assert_eq!(
+            kind(&frame(&lab, Some(ball(3.5, 80.0, 1.0)), 5)).as_deref(),
+            Some("ball_off_dome")
+        );
+        lab.insert_pins(
+            Finger::Index,
+            &[Point3::new(0.0, 0.0, 20.5), Point3::new(8.47, 0.0, 17.77)],
+        );
+        let pins = lab
+            .world()
+            .lock()
+            .unwrap()
+            .world
+            .indenter(Finger::Index)
+            .cloned();
+        assert_eq!(
+            kind(&frame(&lab, pins, 6)).as_deref(),
+            Some("several_contacts")
+        );
+    }
+
+    #[test]
+    fn reference_without_a_lit_dome_is_rejected() {
+        let dark = GrayImage::from_pixel(640, 480, image::Luma([3]));
+        let verdict = judge_reference(&dark);
+        assert_eq!(verdict.status, StepStatus::Failed);
+        assert_eq!(verdict.error.unwrap().kind, "no_dome");
+        let lab = lab();
+        assert_eq!(
+            judge_reference(&frame(&lab, None, 1)).status,
+            StepStatus::Done
+        );
+    }
 }
