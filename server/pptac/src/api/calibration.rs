@@ -849,7 +849,7 @@ fn solve_blocking(
     };
     let (residuals, per_hole) = residual_tables(&report);
     let overlay = overlay::draw(&reference, &residuals, 1.0);
-    let overlay_png = overlay::encode_rgb_png(&overlay)
+    let overlay_png = crate::wizard::store::encode_png(&overlay)
         .map_err(|e| ApiError::internal(format!("overlay PNG: {e}")))?;
     let result = SolveResult {
         rms_px: report.rmse_px,

@@ -63,13 +63,3 @@ pub fn draw(reference: &GrayImage, residuals: &[PinResidual], magnify: f64) -> R
     }
     image
 }
-
-/// Encodes an RGB image as PNG.
-pub fn encode_rgb_png(image: &RgbImage) -> Result<Vec<u8>, image::ImageError> {
-    let mut bytes = Vec::new();
-    image.write_to(
-        &mut std::io::Cursor::new(&mut bytes),
-        image::ImageFormat::Png,
-    )?;
-    Ok(bytes)
-}

@@ -96,8 +96,11 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     result
 }
 
-/// Encodes an 8-bit grey image as PNG.
-pub fn encode_png(image: &GrayImage) -> Result<Vec<u8>, image::ImageError> {
+/// Encodes an image (grey captures, RGB overlays) as PNG.
+pub fn encode_png<P>(image: &image::ImageBuffer<P, Vec<u8>>) -> Result<Vec<u8>, image::ImageError>
+where
+    P: image::Pixel<Subpixel = u8> + image::PixelWithColorType,
+{
     let mut bytes = Vec::new();
     image.write_to(
         &mut std::io::Cursor::new(&mut bytes),
