@@ -7,7 +7,11 @@ prefix's keypoints p by the FK difference, so the prefix stays kinematically con
 1. **gamma noise**: Gaussian noise on gamma = (q, wrist rotation, wrist height) of every
    prefix frame (sensor/tracking noise).
 2. **amplified drift** (rising or falling terrain): one Gaussian offset of gamma drawn for the
-   first frame and applied growing over later frames: frame j gets (j + 1) * delta.
+   first frame and applied growing over later frames: frame j gets (j + 1) * delta. Unlike
+   measurement noise, a drift moves the hand relative to the terrain, so each dome's d_tac
+   changes with it: a dome apex lowered by dz presses dz deeper (clamped to 0 .. the dataset
+   maximum). This is what teaches the policy to answer a depth error: the clean future, which
+   holds the target depth, is the way back.
 3. **stuck fingers**: 2..5 consecutive prefix frames frozen (each a copy of the block's first
    frame, all rates zero) with d_tac set to its maximum (the dataset's per-finger maximum).
 """
@@ -25,13 +29,13 @@ from .fk import HandFK, rotation_from_6d
 class DisturbanceConfig:
     """Probabilities and scales (radians, metres)."""
     p_gamma_noise: float = 0.4
-    q_noise_rad: float = 0.03
-    rotation_noise_rad: float = 0.02
-    height_noise_m: float = 0.002
+    q_noise_rad: float = 0.01
+    rotation_noise_rad: float = 0.01
+    height_noise_m: float = 0.001
     p_drift: float = 0.3
-    q_drift_rad: float = 0.01
-    rotation_drift_rad: float = 0.005
-    height_drift_m: float = 0.001
+    q_drift_rad: float = 0.003
+    rotation_drift_rad: float = 0.002
+    height_drift_m: float = 0.0003
     p_freeze: float = 0.2
 
     def to_dict(self):
@@ -51,6 +55,11 @@ def _rotation_vector_matrix(w: torch.Tensor) -> torch.Tensor:
     return eye + sin * skew + (1 - cos) * (skew @ skew)
 
 
+# Keypoint index of each dome apex in d_tac order (thumb, index, middle, ring): the keypoints
+# run per finger in bus order (index, middle, ring, thumb), the apex fourth (docs/state.md).
+TIP_KEYPOINT_FOR_DEPTH = [15, 3, 7, 11]
+
+
 class Disturber:
     """Applies the three disturbances to raw prefix states [B, 5, 152]."""
 
@@ -61,8 +70,9 @@ class Disturber:
         self.s = slices
         self.max_depth_mm = max_depth_mm
 
-    def _move_gamma(self, prefix, mask, dq, dw, dh):
-        """Adds dq [B,F,16], world rotation vectors dw [B,F,3], dh [B,F] where mask [B]."""
+    def _move_gamma(self, prefix, mask, dq, dw, dh, move_depth=False):
+        """Adds dq [B,F,16], world rotation vectors dw [B,F,3], dh [B,F] where mask [B]; with
+        `move_depth`, d_tac follows the vertical motion of each dome apex."""
         s = self.s
         q = prefix[..., s["q"]]
         rotation = rotation_from_6d(prefix[..., s["R"]])
@@ -79,6 +89,10 @@ class Disturber:
         out[..., s["R"]] = torch.cat([new_rotation[..., :, 0], new_rotation[..., :, 1]], -1)
         out[..., s["p_wrist"]] = new_height[..., None]
         out[..., s["p"]] = prefix[..., s["p"]] + (after - before).flatten(-2)
+        if move_depth:
+            apex_dz_mm = (after - before)[..., TIP_KEYPOINT_FOR_DEPTH, 2] * 1e3
+            out[..., s["d_tac"]] = torch.minimum(
+                (prefix[..., s["d_tac"]] - apex_dz_mm).clamp_min(0.0), self.max_depth_mm)
         return out
 
     def __call__(self, prefix: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
@@ -101,7 +115,8 @@ class Disturber:
             growth = torch.arange(1, frames + 1, dtype=prefix.dtype)[None, :, None]
             prefix = self._move_gamma(prefix, mask, normal(batch, 1, 16) * c.q_drift_rad * growth,
                                       normal(batch, 1, 3) * c.rotation_drift_rad * growth,
-                                      (normal(batch, 1, 1) * c.height_drift_m * growth)[..., 0])
+                                      (normal(batch, 1, 1) * c.height_drift_m * growth)[..., 0],
+                                      move_depth=True)
         mask = chance(c.p_freeze)
         if mask.any():
             prefix = prefix.clone()

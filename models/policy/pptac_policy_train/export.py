@@ -8,8 +8,9 @@ OUT/policy_int8.onnx (onnxruntime quantize_dynamic, QInt8 weights), a sidecar `.
 each (format pptac-policy-v1: schedule, normalisation, training summary, one held-out example
 input), and with --fixture OUT/fixture.json: PyTorch outputs of two denoiser calls (batch 2)
 and of a whole 10-call sampling with recorded noise, for the Rust equality tests.
-Normalisation is inside the graph: `prefix_state` in physical units, `x_t`/`x0` normalised,
-`future_state` = x0 denormalised.
+Normalisation is inside the graph: `prefix_state` in physical units, `x_t`/`x0` in the
+model's future units (relative to the last prefix frame for `future_relative` models, model.py),
+`future_state` = x0 in physical units.
 """
 
 from __future__ import annotations
@@ -36,7 +37,10 @@ ALPHA_BAR_CHECK_STEPS = [1, 100, 500, 900, 1000]
 def load_checkpoint(path: Path) -> tuple[Denoiser, dict]:
     checkpoint = torch.load(path, map_location="cpu", weights_only=False)
     model = Denoiser(DenoiserConfig(**checkpoint["config"]))
-    model.load_state_dict(checkpoint["state_dict"])
+    state = dict(checkpoint["state_dict"])
+    # Checkpoints from before the relative future normalisation have no delta_std (unused).
+    state.setdefault("delta_std", torch.ones(STATE_DIM))
+    model.load_state_dict(state)
     model.eval()
     return model, checkpoint
 
@@ -127,6 +131,8 @@ def sidecar(model: Denoiser, checkpoint: dict, weights: str, example, losses: di
         "denoiser": checkpoint["config"],
         "mean": model.mean.tolist(),
         "std": model.std.tolist(),
+        # With `denoiser.future_relative`, x_t/x0 are (future - last prefix frame) / this.
+        "future_delta_std": model.delta_std.tolist(),
         "training": {
             "iterations": checkpoint["iterations_done"],
             "train_seconds": round(checkpoint["train_seconds"], 1),

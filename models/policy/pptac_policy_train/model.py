@@ -3,10 +3,20 @@
 Tokens (width `width`, 512 in the paper):
   0      conditioning: MLP([sinusoidal(t) (128), sinusoidal(frame index) (32), d_bar_tac / 3 mm (4)])
   1..5   prefix states (clean, normalised by the dataset mean/std), linear 152 -> width
-  6..10  noisy future states x_t (normalised), the same linear projection
+  6..10  noisy future states x_t (future normalisation, below), the same linear projection
 plus a learned absolute positional embedding per token slot (11 x width). Then `layers`
 pre-norm encoder layers (heads, feed-forward `ff_width`, GELU, no dropout by default), a final
 LayerNorm and a linear width -> 152 on the five future tokens: the clean future x0 (normalised).
+
+Future normalisation (`future_relative`): with it off, future states are normalised like the
+prefix, (x - mean) / std over the whole dataset. With it on (this project's default), they are
+normalised relative to the last prefix frame, (x_k - x_prefix[-1]) / delta_std, with
+delta_std the per-component spread of that difference in the training windows. The model still
+predicts the clean future states x0 (their normalised form); what changes is the unit: a joint
+moves ~0.005 rad in a quarter second but ranges over ~0.5 rad in the data, so in global units
+the motion the policy has to get right is a hundredth of a unit and a short CPU run cannot
+resolve it. The diffusion (noise, re-noising) runs in these units; the ONNX interface is the
+same either way.
 
 All inputs are float32 so the Rust side feeds one element type:
   prefix_state     [B, 5, 152]  raw state (physical units, docs/state.md)
@@ -16,7 +26,7 @@ All inputs are float32 so the Rust side feeds one element type:
   target_depth_mm  [B, 4]       d_bar_tac, thumb/index/middle/ring
 Outputs:
   x0               [B, 5, 152]  predicted clean future, normalised (what the sampler re-noises)
-  future_state     [B, 5, 152]  the same denormalised: x0 * std + mean (physical units)
+  future_state     [B, 5, 152]  the same in physical units (see "Future normalisation")
 """
 
 from __future__ import annotations
@@ -44,6 +54,7 @@ class DenoiserConfig:
     heads: int = 4
     ff_width: int = 1024
     dropout: float = 0.0
+    future_relative: bool = False
 
     def to_dict(self):
         return asdict(self)
@@ -62,7 +73,7 @@ class Denoiser(nn.Module):
     """x0-predicting denoiser; `mean`/`std` [152] are the dataset statistics (buffers)."""
 
     def __init__(self, config: DenoiserConfig, mean: torch.Tensor | None = None,
-                 std: torch.Tensor | None = None):
+                 std: torch.Tensor | None = None, delta_std: torch.Tensor | None = None):
         super().__init__()
         self.config = config
         self.state_dim = STATE_DIM
@@ -71,6 +82,8 @@ class Denoiser(nn.Module):
         width = config.width
         self.register_buffer("mean", torch.zeros(STATE_DIM) if mean is None else mean.float())
         self.register_buffer("std", torch.ones(STATE_DIM) if std is None else std.float())
+        self.register_buffer("delta_std",
+                             torch.ones(STATE_DIM) if delta_std is None else delta_std.float())
         self.condition = nn.Sequential(
             nn.Linear(STEP_EMBED + FRAME_EMBED + 4, width), nn.SiLU(), nn.Linear(width, width))
         self.state_in = nn.Linear(STATE_DIM, width)
@@ -91,6 +104,18 @@ class Denoiser(nn.Module):
     def denormalise(self, state: torch.Tensor) -> torch.Tensor:
         return state * self.std + self.mean
 
+    def normalise_future(self, future: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
+        """Raw future states [B, 5, 152] -> the diffusion's units, given the raw prefix."""
+        if self.config.future_relative:
+            return (future - prefix[:, -1:]) / self.delta_std
+        return self.normalise(future)
+
+    def denormalise_future(self, x0: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
+        """Inverse of `normalise_future`: physical units."""
+        if self.config.future_relative:
+            return x0 * self.delta_std + prefix[:, -1:]
+        return self.denormalise(x0)
+
     def forward(self, prefix_state, x_t, diffusion_step, frame_index, target_depth_mm):
         condition = torch.cat([
             sinusoidal(diffusion_step, STEP_EMBED, 10000.0),
@@ -105,7 +130,7 @@ class Denoiser(nn.Module):
         for layer in self.layers:
             tokens = layer(tokens)
         x0 = self.state_out(self.norm(tokens[:, 1 + PREFIX:]))
-        return x0, self.denormalise(x0)
+        return x0, self.denormalise_future(x0, prefix_state)
 
     def parameter_count(self) -> int:
         return sum(p.numel() for p in self.parameters())

@@ -3,7 +3,8 @@
     python -m pptac_policy_train.train --data DATASET --out RUN_DIR [--iterations N]
         [--batch 64] [--no-disturbance] [--time-budget-min M] [--bf16] [--threads 1]
 
-Loss: MSE(x0_hat, x0) in normalised units + lambda * L_consist, where L_consist is the mean
+Loss: MSE(x0_hat, x0) in the model's future units (relative to the last prefix frame by
+default, docs/policy.md) + lambda * L_consist, where L_consist is the mean
 squared residual fk(q_pred, R_pred, wrist_pred) - p_pred of the predicted future keypoints,
 divided per component by the dataset std of p (so both terms are in normalised units). The
 wrist's x, y are not in the state (constant in the synthetic data); they are taken from the
@@ -59,6 +60,21 @@ class ConsistencyLoss:
         return (((keypoints - p) / self.p_std) ** 2).mean()
 
 
+def future_delta_std(data: SynthDataset, disturber, rng: np.random.Generator,
+                     generator: torch.Generator, windows: int = 8192) -> torch.Tensor:
+    """Per-component std [152] of future - last prefix frame over training windows, drawn
+    (and disturbed) as the training draws them, floored at 1 % of the component's global std
+    so that components that hardly move in a quarter second stay well scaled."""
+    deltas = []
+    for _ in range(windows // 256):
+        prefix, future, _, _ = data.batch(rng, 256)
+        if disturber is not None:
+            prefix = disturber(prefix, generator)
+        deltas.append((future - prefix[:, -1:]).reshape(-1, future.shape[-1]).double())
+    delta = torch.cat(deltas)
+    return torch.sqrt((delta ** 2).mean(0)).float()
+
+
 def learning_rate(step: int, args) -> float:
     if step < args.warmup:
         return args.lr * (step + 1) / args.warmup
@@ -84,6 +100,10 @@ def parse_args(argv=None):
     parser.add_argument("--heads", type=int, default=4)
     parser.add_argument("--ff-width", type=int, default=1024)
     parser.add_argument("--dropout", type=float, default=0.0)
+    parser.add_argument("--future-normalisation", choices=["relative", "global"],
+                        default="relative",
+                        help="future states relative to the last prefix frame (default) or in "
+                             "the dataset's global mean/std (docs/policy.md)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--bf16", action="store_true", help="bf16 autocast for the transformer")
     parser.add_argument("--device", default="cpu")
@@ -111,8 +131,8 @@ def main(argv=None):
     heldout = SynthDataset(args.heldout, limit=500) if args.heldout else None
     mean, std = data.statistics()
     slices = state_slices()
-    config = DenoiserConfig(args.layers, args.width, args.heads, args.ff_width, args.dropout)
-    model = Denoiser(config, mean, std).to(device)
+    config = DenoiserConfig(args.layers, args.width, args.heads, args.ff_width, args.dropout,
+                            future_relative=args.future_normalisation == "relative")
     fk = HandFK().to(device)
     consistency = ConsistencyLoss(fk, slices, std[slices["p"]].to(device))
     max_depth_mm = torch.from_numpy(data.component_max(slices["d_tac"]))
@@ -120,10 +140,12 @@ def main(argv=None):
     # Disturbances run on the CPU batch (before it moves to the device), with their own FK.
     disturber = None if args.no_disturbance else Disturber(disturbance, HandFK(), slices,
                                                            max_depth_mm)
-    alpha_bar = ddpm.alpha_bar_table().to(device)
-    optimiser = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     rng = np.random.default_rng(args.seed)
     generator = torch.Generator().manual_seed(args.seed)
+    delta_std = torch.maximum(future_delta_std(data, disturber, rng, generator), 0.01 * std)
+    model = Denoiser(config, mean, std, delta_std).to(device)
+    alpha_bar = ddpm.alpha_bar_table().to(device)
+    optimiser = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     print(f"{len(data)} trajectories, {model.parameter_count()} parameters, "
           f"disturbance {'off' if disturber is None else 'on'}, load {time.time() - started:.1f} s",
           flush=True)
@@ -173,13 +195,14 @@ def main(argv=None):
         noise = torch.randn(future.shape, generator=generator)
         prefix, future, frame_index, depth, t, noise = (
             v.to(device) for v in (prefix, future, frame_index, depth, t, noise))
-        x0 = model.normalise(future)
+        x0 = model.normalise_future(future, prefix)
         x_t = ddpm.q_sample(x0, t, noise, alpha_bar)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16):
             x0_hat, _ = model(prefix, x_t, t.float(), frame_index, depth)
         x0_hat = x0_hat.float()
         mse = torch.mean((x0_hat - x0) ** 2)
-        consist = consistency(model.denormalise(x0_hat), consistency.wrist_xy(future))
+        consist = consistency(model.denormalise_future(x0_hat, prefix),
+                              consistency.wrist_xy(future))
         loss = mse + args.lambda_consist * consist
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
@@ -199,7 +222,7 @@ def main(argv=None):
                 with torch.no_grad():
                     v_prefix, v_future, v_frame, v_depth, v_t, v_noise = (
                         v.to(device) for v in (*val_batch, val_t, val_noise))
-                    v_x0 = model.normalise(v_future)
+                    v_x0 = model.normalise_future(v_future, v_prefix)
                     v_hat, _ = model(v_prefix, ddpm.q_sample(v_x0, v_t, v_noise, alpha_bar),
                                      v_t.float(), v_frame, v_depth)
                     entry["val_mse"] = torch.mean((v_hat - v_x0) ** 2).item()
