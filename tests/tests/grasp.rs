@@ -208,6 +208,13 @@ fn pptac_experiment_runs_a_protocol_without_a_server() {
         "{}",
         String::from_utf8_lossy(&bad.stderr)
     );
+    let bad = run(&["--settings", r#"{"policy_execute_frames": 9}"#]);
+    assert!(!bad.status.success());
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("settings.policy_execute_frames"),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
     let output = run(&[
         "--controllers",
         "force_tracking",

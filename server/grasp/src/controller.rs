@@ -25,6 +25,8 @@ pub enum Phase {
     RotateAboutContact,
     /// Turning about the line through two contacts until a third touches.
     RotateAboutAxis,
+    /// Pressing down after the third contact until the touching domes reach the target depth.
+    Press,
     /// Closing with the closing motion while holding the target depth.
     Close,
     /// Bringing the thumb and the first two fingers together over the buckled sheet.
@@ -48,6 +50,7 @@ impl Phase {
             Phase::Descend => "descend",
             Phase::RotateAboutContact => "rotate_about_contact",
             Phase::RotateAboutAxis => "rotate_about_axis",
+            Phase::Press => "press",
             Phase::Close => "close",
             Phase::Pinch => "pinch",
             Phase::Squeeze => "squeeze",
@@ -337,7 +340,7 @@ impl GraspController {
                     self.pivot_world_m = vec![self.contact_point(self.contacts[0])];
                     self.rotated_rad = 0.0;
                     if self.contacts.len() >= 3 {
-                        self.start_closing(observation, command);
+                        self.enter(Phase::Press, now);
                     } else if self.contacts.len() == 2 {
                         self.pivot_world_m
                             .push(self.contact_point(self.contacts[1]));
@@ -368,7 +371,7 @@ impl GraspController {
                     3
                 };
                 if self.contacts.len() >= 3 {
-                    self.start_closing(observation, command);
+                    self.enter(Phase::Press, now);
                     return;
                 }
                 if self.contacts.len() >= wanted {
@@ -399,6 +402,27 @@ impl GraspController {
                 let pivot = self.pivot_world_m[0];
                 command.world_from_wrist =
                     rotate_about_point(&command.world_from_wrist, &pivot, &axis, angle);
+            }
+            Phase::Press => {
+                let depths: Vec<f64> = observation
+                    .deformation_depth_mm
+                    .iter()
+                    .zip(touching)
+                    .filter_map(|(&depth, touches)| touches.then_some(depth))
+                    .collect();
+                let mean_mm = depths.iter().sum::<f64>() / depths.len().max(1) as f64;
+                let deepest_mm = depths.iter().copied().fold(0.0, f64::max);
+                let step = self.settings.press_speed_m_s * dt;
+                if mean_mm >= self.target_depth_mm
+                    || deepest_mm >= self.settings.max_target_depth_mm
+                    || step <= 0.0
+                    || in_phase_s * self.settings.press_speed_m_s >= self.settings.max_press_m
+                {
+                    self.start_closing(observation, command);
+                    return;
+                }
+                command.world_from_wrist =
+                    Translation3::new(0.0, 0.0, -step) * command.world_from_wrist;
             }
             Phase::Close => {
                 self.respond_to_slip(observation);
@@ -629,5 +653,74 @@ impl GraspController {
             }
         }
         command.joint_goal_rad = clamp_to_limits(&goal);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::closing::{ClosingInput, ClosingStart};
+
+    /// A closing motion that holds the command it is given.
+    struct Still;
+
+    impl ClosingMotion for Still {
+        fn name(&self) -> &'static str {
+            "still"
+        }
+
+        fn start(&mut self, _start: &ClosingStart) -> Result<(), String> {
+            Ok(())
+        }
+
+        fn tick(
+            &mut self,
+            _input: &ClosingInput<'_>,
+            _command: &mut GraspCommand,
+        ) -> Result<(), String> {
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn the_press_after_three_contacts_descends_until_the_target_depth() {
+        let kinematics = Arc::new(HandKinematics::pptac().unwrap());
+        let settings = GraspSettings {
+            approach_s: 0.0,
+            ..GraspSettings::default()
+        };
+        let target_mm = settings.target_depth_mm;
+        let mut controller =
+            GraspController::new(settings, kinematics, Box::new(Still), true, None, [0.0; 2]);
+        let q_rad = [0.0; 16];
+        let world_from_wrist = Isometry3::translation(0.0, 0.0, 0.13);
+        let mut command = GraspCommand {
+            joint_goal_rad: q_rad,
+            world_from_wrist,
+        };
+        let mut time_s = 0.0;
+        let mut tick = |controller: &mut GraspController, command: &mut GraspCommand, depth_mm| {
+            time_s += 1.0 / 120.0;
+            let observation = GraspObservation {
+                time_s,
+                q_rad: &q_rad,
+                world_from_wrist: &world_from_wrist,
+                deformation_depth_mm: [depth_mm; 4],
+                p_slip: [None; 4],
+                slip: [false; 4],
+            };
+            controller.tick(&observation, command);
+            controller.phase().clone()
+        };
+        // Approach, then all four domes touch at once on the first descent tick.
+        tick(&mut controller, &mut command, 0.0);
+        assert_eq!(tick(&mut controller, &mut command, 0.3), Phase::Press);
+        let before_m = command.world_from_wrist.translation.z;
+        assert_eq!(tick(&mut controller, &mut command, 0.6), Phase::Press);
+        assert!(
+            command.world_from_wrist.translation.z < before_m,
+            "the press lowers the wrist"
+        );
+        assert_eq!(tick(&mut controller, &mut command, target_mm), Phase::Close);
     }
 }

@@ -92,6 +92,12 @@ pub struct GraspSettings {
     pub pinch_distance_m: f64,
     /// Speed at which thumb and fingers close the pinch, m/s.
     pub pinch_speed_m_s: f64,
+    /// Speed of the press that follows the third contact, m/s: the wrist descends until the
+    /// touching domes' mean depth reaches the target, so that closing starts where the
+    /// policy's training motions start (at the target depth). 0 skips the press.
+    pub press_speed_m_s: f64,
+    /// The press stops after this much descent even if the target is not reached, m.
+    pub max_press_m: f64,
     /// Time allowed to close the pinch, s.
     pub pinch_timeout_s: f64,
     /// How far the domes press into each other through the fold while squeezing, mm.
@@ -128,6 +134,8 @@ impl Default for GraspSettings {
             rotate_speed_rad_s: 0.15,
             max_rotation_rad: 0.4,
             close_duration_s: 5.0,
+            press_speed_m_s: 0.005,
+            max_press_m: 0.005,
             slide_m: 0.025,
             pinch_distance_m: 0.036,
             pinch_speed_m_s: 0.02,
@@ -139,7 +147,7 @@ impl Default for GraspSettings {
             hold_s: 1.0,
             lost_contact_s: 1.0,
             timeout_s: 40.0,
-            policy_execute_frames: 1,
+            policy_execute_frames: 3,
         }
     }
 }
@@ -173,6 +181,8 @@ impl GraspSettings {
         check("rotate_speed_rad_s", self.rotate_speed_rad_s, 1e-3, 1.0)?;
         check("max_rotation_rad", self.max_rotation_rad, 0.0, 1.5)?;
         check("close_duration_s", self.close_duration_s, 0.5, 60.0)?;
+        check("press_speed_m_s", self.press_speed_m_s, 0.0, 0.05)?;
+        check("max_press_m", self.max_press_m, 0.0, 0.02)?;
         check("slide_m", self.slide_m, 0.0, 0.06)?;
         check("pinch_distance_m", self.pinch_distance_m, 0.02, 0.2)?;
         check("pinch_speed_m_s", self.pinch_speed_m_s, 1e-3, 0.1)?;

@@ -30,6 +30,10 @@ pub struct ExperimentArgs {
     /// Seed of the sim's noise.
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Grasp settings as JSON, the `settings` of the request (unnamed fields keep their
+    /// defaults), e.g. `{"policy_execute_frames": 5}`.
+    #[arg(long, value_name = "JSON")]
+    pub settings: Option<String>,
     /// Data folder the record goes to (default as for `serve`).
     #[arg(long, value_name = "DIR")]
     pub data: Option<PathBuf>,
@@ -49,6 +53,11 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
     set("trials_per_cell", serde_json::json!(args.trials_per_cell));
     set("target_depth_mm", serde_json::json!(args.target_depth_mm));
     set("seed", serde_json::json!(args.seed));
+    if let Some(settings) = &args.settings {
+        let settings: serde_json::Value =
+            serde_json::from_str(settings).context("--settings is not JSON")?;
+        set("settings", settings);
+    }
     // Parsed as the API parses its body, so that both refuse the same input alike.
     let request: crate::experiments::ExperimentRequest =
         serde_json::from_value(serde_json::Value::Object(request))
