@@ -404,14 +404,18 @@ impl GraspController {
                     rotate_about_point(&command.world_from_wrist, &pivot, &axis, angle);
             }
             Phase::Press => {
-                let depths: Vec<f64> = observation
+                let (sum_mm, count, deepest_mm) = observation
                     .deformation_depth_mm
                     .iter()
                     .zip(touching)
-                    .filter_map(|(&depth, touches)| touches.then_some(depth))
-                    .collect();
-                let mean_mm = depths.iter().sum::<f64>() / depths.len().max(1) as f64;
-                let deepest_mm = depths.iter().copied().fold(0.0, f64::max);
+                    .filter(|&(_, touches)| touches)
+                    .fold(
+                        (0.0, 0u32, 0.0_f64),
+                        |(sum, count, deepest), (&depth, _)| {
+                            (sum + depth, count + 1, deepest.max(depth))
+                        },
+                    );
+                let mean_mm = sum_mm / f64::from(count.max(1));
                 let step = self.settings.press_speed_m_s * dt;
                 if mean_mm >= self.target_depth_mm
                     || deepest_mm >= self.settings.max_target_depth_mm
