@@ -53,6 +53,19 @@ struct Counters {
     error: Mutex<Option<String>>,
 }
 
+impl Counters {
+    /// Samples waiting in the queue, given the `queued` count. The writer counts a sample as
+    /// dequeued just after receiving it, so for that moment the difference also counts a
+    /// sample the queue no longer holds; a bounded queue never holds more than its capacity.
+    fn depth(&self, queued: u64) -> u64 {
+        let depth = queued.saturating_sub(self.dequeued.load(Ordering::Relaxed));
+        match self.capacity.load(Ordering::Relaxed) {
+            0 => depth,
+            capacity => depth.min(capacity),
+        }
+    }
+}
+
 struct Shared {
     dir: PathBuf,
     manifest: Mutex<Manifest>,
@@ -935,8 +948,9 @@ impl RecorderHandle {
         match tx.try_send(Msg::Sample(msg)) {
             Ok(()) => {
                 let queued = counters.queued.fetch_add(1, Ordering::Relaxed) + 1;
-                let depth = queued.saturating_sub(counters.dequeued.load(Ordering::Relaxed));
-                counters.high_water.fetch_max(depth, Ordering::Relaxed);
+                counters
+                    .high_water
+                    .fetch_max(counters.depth(queued), Ordering::Relaxed);
                 true
             }
             Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => {
@@ -1049,7 +1063,7 @@ impl RecorderHandle {
                     queued,
                     written: c.written.load(Ordering::Relaxed),
                     dropped: c.dropped.load(Ordering::Relaxed),
-                    queue_depth: queued.saturating_sub(c.dequeued.load(Ordering::Relaxed)),
+                    queue_depth: c.depth(queued),
                     queue_high_water: c.high_water.load(Ordering::Relaxed),
                     queue_capacity: c.capacity.load(Ordering::Relaxed),
                     bytes_written: c.bytes.load(Ordering::Relaxed),
