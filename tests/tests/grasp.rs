@@ -222,32 +222,54 @@ fn pptac_experiment_runs_a_protocol_without_a_server() {
         "{}",
         String::from_utf8_lossy(&bad.stderr)
     );
-    let output = run(&[
-        "--controllers",
-        "force_tracking",
-        "--materials",
-        "paper",
-        "--trials-per-cell",
-        "1",
-    ]);
-    let stdout = String::from_utf8_lossy(&output.stdout);
+    let force_tracking_on_paper = |extra: &[&str]| {
+        let output = run(&[
+            &[
+                "--controllers",
+                "force_tracking",
+                "--materials",
+                "paper",
+                "--trials-per-cell",
+                "1",
+            ],
+            extra,
+        ]
+        .concat());
+        let stdout = String::from_utf8_lossy(&output.stdout).into_owned();
+        assert!(
+            output.status.success(),
+            "{stdout}\n{}",
+            String::from_utf8_lossy(&output.stderr)
+        );
+        let rows: Vec<String> = stdout
+            .lines()
+            .filter(|line| line.starts_with("force_tracking,paper,"))
+            .map(str::to_owned)
+            .collect();
+        let terrains: Vec<&str> = rows
+            .iter()
+            .map(|row| row.split(',').nth(2).unwrap())
+            .collect();
+        assert_eq!(terrains, ["plane", "slope", "book", "spline"], "{stdout}");
+        rows
+    };
+    // Drawn scenes (the default): whatever they give, any trial runs again from the record.
+    force_tracking_on_paper(&[]);
+    let replay = run(&["replay", "experiment-000001", "--trial", "3"]);
+    let replayed = String::from_utf8_lossy(&replay.stdout);
     assert!(
-        output.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&output.stderr)
+        replay.status.success() && replayed.contains("the replay gives what the record says"),
+        "{replayed}\n{}",
+        String::from_utf8_lossy(&replay.stderr)
     );
-    let rows: Vec<&str> = stdout
-        .lines()
-        .filter(|line| line.starts_with("force_tracking,paper,"))
-        .collect();
-    let terrains: Vec<&str> = rows
-        .iter()
-        .map(|row| row.split(',').nth(2).unwrap())
-        .collect();
-    assert_eq!(terrains, ["plane", "slope", "book", "spline"], "{stdout}");
+    assert!(replayed.contains(r#""kind":"spline""#), "{replayed}");
+    let missing = run(&["replay", "experiment-000001", "--trial", "4"]);
+    assert!(!missing.status.success());
+    // The nominal scenes, every trial alike.
+    let rows = force_tracking_on_paper(&["--fixed-scenes"]);
     assert!(
         rows.iter().all(|row| row.contains(",1,1,1.000,")),
-        "force tracking picks up paper on every terrain: {stdout}"
+        "force tracking picks up paper on every nominal terrain: {rows:?}"
     );
     // The record stays in the data folder, where `pptac serve` lists it.
     assert!(

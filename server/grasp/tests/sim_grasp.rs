@@ -71,7 +71,10 @@ fn establish_contact_reaches_three_contacts_on_all_four_terrains() {
     for terrain in [
         TerrainSpec::Plane,
         TerrainSpec::Slope { angle_deg: 10.0 },
-        TerrainSpec::Book { edge_x_m: 0.0 },
+        TerrainSpec::Book {
+            edge_x_m: 0.0,
+            yaw_deg: 0.0,
+        },
         TerrainSpec::Spline { seed: 3 },
     ] {
         let outcome = run_trial(terrain.clone(), SheetSpec::default(), None);

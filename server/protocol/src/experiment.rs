@@ -53,6 +53,65 @@ impl ExperimentStatus {
     }
 }
 
+/// Which seeds an experiment's trials draw their scenes and noise from. Settings are chosen
+/// on the development seeds; the tables the docs report come from the evaluation seeds, which
+/// no tuning reads. The two sets are disjoint for every `seed`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum SeedSet {
+    /// For choosing settings.
+    Development,
+    /// For reporting (the default).
+    #[default]
+    Evaluation,
+}
+
+impl SeedSet {
+    /// The name on the wire, e.g. `evaluation`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            SeedSet::Development => "development",
+            SeedSet::Evaluation => "evaluation",
+        }
+    }
+
+    /// A number that separates the two sets' random streams (mixed into every trial seed).
+    pub fn stream(self) -> u64 {
+        match self {
+            SeedSet::Development => 0x0064_6576_656c_6f70, // "develop"
+            SeedSet::Evaluation => 0x6576_616c_7561_7465,  // "evaluate"
+        }
+    }
+}
+
+/// One trial of an experiment: which it was, the scene it drew and what it gave. With the
+/// record's `settings` and the cell's controller, enough to run it again exactly
+/// (`pptac experiment replay`, or `POST /api/grasp` with `scene` and `seed` on the live lab).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct ExperimentTrial {
+    /// Position of its cell in `cells` (the plan's order).
+    pub cell: usize,
+    /// Index of the trial within its cell.
+    pub trial: u32,
+    /// The controller (as in its cell).
+    pub controller: String,
+    /// Seed of the trial's random streams (the world's noise, the controller's).
+    pub seed: u64,
+    /// The scene it ran on, as `POST /api/grasp` takes `scene` (terrain, sheet, hand start).
+    #[cfg_attr(feature = "openapi", schema(value_type = Object))]
+    pub scene: serde_json::Value,
+    /// The sheet was pinched and lifted.
+    pub success: bool,
+    /// The controller aborted.
+    pub aborted: bool,
+    /// Slip events responded to.
+    pub slips: u32,
+    /// How high the held sheet was lifted, mm.
+    pub lifted_mm: f64,
+}
+
 /// One row of the results table.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
@@ -105,9 +164,35 @@ pub struct ExperimentRecord {
     pub elapsed_s: f64,
     /// Why it failed, when it did.
     pub error: Option<String>,
+    /// Which seed set the trials drew from.
+    #[serde(default)]
+    pub seeds: SeedSet,
+    /// The experiment's seed.
+    #[serde(default)]
+    pub seed: u64,
+    /// Whether each trial drew its own scene around the cell's (else every trial of a cell ran
+    /// the cell's nominal scene).
+    #[serde(default)]
+    pub randomised_scenes: bool,
+    /// The grasp settings every trial ran with (as `POST /api/grasp` takes `settings`).
+    #[serde(default)]
+    #[cfg_attr(feature = "openapi", schema(value_type = Object))]
+    pub settings: serde_json::Value,
+    /// Every finished trial, by cell and index.
+    #[serde(default)]
+    pub trials: Vec<ExperimentTrial>,
 }
 
 impl ExperimentRecord {
+    /// Files `trial` among the finished trials, keeping them ordered by cell and index.
+    pub fn add_trial(&mut self, trial: ExperimentTrial) {
+        let key = (trial.cell, trial.trial);
+        let at = self
+            .trials
+            .partition_point(|existing| (existing.cell, existing.trial) < key);
+        self.trials.insert(at, trial);
+    }
+
     /// Whether any trial has finished.
     pub fn has_results(&self) -> bool {
         self.cells.iter().any(|cell| cell.trials > 0)
@@ -155,5 +240,9 @@ mod tests {
         ] {
             assert_eq!(serde_json::to_value(status).unwrap(), status.as_str());
         }
+        for seeds in [SeedSet::Development, SeedSet::Evaluation] {
+            assert_eq!(serde_json::to_value(seeds).unwrap(), seeds.as_str());
+        }
+        assert_ne!(SeedSet::Development.stream(), SeedSet::Evaluation.stream());
     }
 }

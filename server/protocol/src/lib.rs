@@ -25,8 +25,8 @@ pub mod trial;
 pub use error::ErrorBody;
 pub use event::{LabEvent, LabEventKind, WsMessage};
 pub use experiment::{
-    ExperimentCell, ExperimentProtocol, ExperimentRecord, ExperimentStatus,
-    PAPER_OVERALL_SUCCESS_RATE,
+    ExperimentCell, ExperimentProtocol, ExperimentRecord, ExperimentStatus, ExperimentTrial,
+    PAPER_OVERALL_SUCCESS_RATE, SeedSet,
 };
 pub use shard::{Shard, ShardError};
 pub use state::{

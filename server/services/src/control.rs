@@ -402,7 +402,10 @@ impl Services {
             let sheet = request
                 .sheet
                 .unwrap_or_else(|| shared.world.sheet().clone());
-            shared.world.set_scene(terrain.clone(), sheet.clone());
+            let mut scene = shared.world.scene();
+            scene.terrain = terrain.clone();
+            scene.sheet = sheet.clone();
+            shared.world.set_scene(&scene);
             (terrain, sheet)
         };
         {

@@ -18,10 +18,12 @@ use parking_lot::Mutex;
 use pptac_devices::LabClock;
 use pptac_grasp::{GraspMode, GraspSettings, run_sim_trial};
 use pptac_protocol::{
-    ExperimentCell, ExperimentProtocol, ExperimentRecord, ExperimentStatus,
-    PAPER_OVERALL_SUCCESS_RATE, Shard,
+    ExperimentCell, ExperimentProtocol, ExperimentRecord, ExperimentStatus, ExperimentTrial,
+    PAPER_OVERALL_SUCCESS_RATE, SeedSet, Shard,
 };
-use pptac_sim::{Material, SheetSpec, SimLab, SimLabConfig, TerrainSpec, UrdfHand};
+use pptac_sim::{
+    Material, Scene, SceneSpread, SheetSpec, SimLab, SimLabConfig, TerrainSpec, UrdfHand, mix_seed,
+};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
@@ -61,9 +63,19 @@ pub struct ExperimentRequest {
     /// Target deformation depth, mm (default 1.5).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub target_depth_mm: Option<f64>,
-    /// Seed of the sim's noise (default 1).
+    /// Seed of the trials' scenes and noise (default 1).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub seed: Option<u64>,
+    /// `evaluation` (default: for reporting) or `development` (for choosing settings): two
+    /// disjoint sets of trial seeds for every `seed`.
+    #[schema(value_type = Option<String>)]
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub seeds: Option<SeedSet>,
+    /// Each trial draws its own scene around the cell's: sheet pose and friction, the book
+    /// edge, the slope, a new uneven surface, the hand's start (default true; false runs the
+    /// cell's nominal scene in every trial).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub randomise_scenes: Option<bool>,
     /// Every other trial parameter, as for `POST /api/grasp` (docs/grasp.md); unnamed fields
     /// keep their defaults.
     #[schema(value_type = Option<Object>)]
@@ -87,8 +99,8 @@ fn name_of<T: Serialize>(value: &T) -> String {
 #[derive(Debug, Clone)]
 struct PlannedCell {
     mode: GraspMode,
-    sheet: SheetSpec,
-    terrain: TerrainSpec,
+    /// The scene its trials draw theirs around.
+    nominal: Scene,
 }
 
 /// Most cells (controllers x scenes) a plan may have.
@@ -137,9 +149,9 @@ impl PlannedCell {
         };
         ExperimentCell {
             controller: self.mode.name().to_owned(),
-            material: name_of(&self.sheet.material),
-            terrain: name_of(&self.terrain),
-            layers: self.sheet.layers,
+            material: name_of(&self.nominal.sheet.material),
+            terrain: name_of(&self.nominal.terrain),
+            layers: self.nominal.sheet.layers,
             trials: counts.trials,
             successes: counts.successes,
             success_rate: per_trial(counts.successes),
@@ -241,7 +253,10 @@ fn plan(request: &ExperimentRequest) -> ServiceResult<(ExperimentProtocol, Vec<P
                 vec![
                     TerrainSpec::Plane,
                     TerrainSpec::Slope { angle_deg: 10.0 },
-                    TerrainSpec::Book { edge_x_m: 0.0 },
+                    TerrainSpec::Book {
+                        edge_x_m: 0.0,
+                        yaw_deg: 0.0,
+                    },
                     TerrainSpec::Spline { seed: 3 },
                 ]
             });
@@ -297,8 +312,11 @@ fn plan(request: &ExperimentRequest) -> ServiceResult<(ExperimentProtocol, Vec<P
         for (sheet, terrain) in &scenes {
             cells.push(PlannedCell {
                 mode,
-                sheet: sheet.clone(),
-                terrain: terrain.clone(),
+                nominal: Scene {
+                    terrain: terrain.clone(),
+                    sheet: sheet.clone(),
+                    ..Scene::default()
+                },
             });
         }
     }
@@ -306,9 +324,9 @@ fn plan(request: &ExperimentRequest) -> ServiceResult<(ExperimentProtocol, Vec<P
 }
 
 /// How the trials of an experiment run, in words (kept in its record).
-const RUNNER: &str = "fast sim: a private simulated world stepped without cameras; the \
-    controllers read the true dome indentation and an oracle slip signal; the policy runs \
-    inline (lab time waits for it)";
+const RUNNER: &str = "fast sim: a private simulated world stepped without cameras, restarted \
+    for each trial on its scene; the controllers read the true dome indentation and an oracle \
+    slip signal; the policy runs inline (lab time waits for it)";
 
 /// Experiments in `<data>/experiments`, one running at a time.
 pub struct Experiments {
@@ -354,6 +372,12 @@ impl Experiments {
             paper_overall_success_rate: PAPER_OVERALL_SUCCESS_RATE,
             elapsed_s: 0.0,
             error: None,
+            seeds: plan.seeds,
+            seed: plan.seed,
+            randomised_scenes: plan.spread.is_some(),
+            settings: serde_json::to_value(&plan.settings)
+                .map_err(|error| ServiceError::Internal(format!("settings: {error}")))?,
+            trials: Vec::new(),
         };
         self.save(&record)?;
         let shared = Arc::new(Mutex::new(record.clone()));
@@ -386,11 +410,12 @@ impl Experiments {
             }
         };
         let slices = shard_slices(&plan.cells, plan.trials, Shard::WHOLE);
-        let report = |position: usize, counts: &TrialCounts| {
+        let report = |position: usize, counts: &TrialCounts, trial: &ExperimentTrial| {
             let index = slices[position].cell;
             let row = plan.cells[index].row(index, counts);
             update(&mut |record| {
                 record.done_trials += 1;
+                record.add_trial(trial.clone());
                 record.cells.retain(|existing| existing.plan_index != index);
                 let at = record
                     .cells
@@ -439,18 +464,42 @@ impl Experiments {
     }
 }
 
-/// What an experiment runs: its cells, trials per cell, the trial settings and the seed.
+/// What an experiment runs: its cells, trials per cell, the trial settings, the seeds and
+/// how far scenes stray (`None`: every trial on its cell's nominal scene).
 struct Plan {
     cells: Vec<PlannedCell>,
     trials: u32,
     settings: GraspSettings,
     seed: u64,
+    seeds: SeedSet,
+    spread: Option<SceneSpread>,
 }
+
+/// Mixed into a trial's seed for its scene's draw, so that the scene's and the noise's
+/// streams differ.
+const SCENE_STREAM: u64 = 0x0073_6365_6e65; // "scene"
 
 impl Plan {
     /// Trials of the whole plan.
     fn total_trials(&self) -> u32 {
         self.cells.len() as u32 * self.trials
+    }
+
+    /// The seed and scene of trial `trial` of `cell`: from the seed set, the experiment's
+    /// seed, the cell's nominal scene and the index, not the controller, so that every
+    /// controller meets the same situations.
+    fn trial(&self, cell: &PlannedCell, trial: u32) -> (u64, Scene) {
+        let seed = mix_seed(&[
+            self.seeds.stream(),
+            self.seed,
+            cell.nominal.key(),
+            u64::from(trial),
+        ]);
+        let scene = match &self.spread {
+            Some(spread) => spread.draw(&cell.nominal, mix_seed(&[seed, SCENE_STREAM])),
+            None => cell.nominal.clone(),
+        };
+        (seed, scene)
     }
 }
 
@@ -477,19 +526,25 @@ fn prepare(
         trials,
         settings,
         seed: request.seed.unwrap_or(1),
+        seeds: request.seeds.unwrap_or_default(),
+        spread: request
+            .randomise_scenes
+            .unwrap_or(true)
+            .then(SceneSpread::default),
     };
     Ok((protocol, plan))
 }
 
 /// Runs `slices` of `plan` on `threads` worker threads (`None`: one per core; at most one per
 /// slice) that take them in order from a shared queue; `report` gets a slice's position in
-/// `slices` and its counts after each of its trials. Stops at the first error and answers it.
+/// `slices`, its counts and the trial after each of its trials. Stops at the first error and
+/// answers it.
 fn run_slices(
     plan: &Plan,
     slices: &[Slice],
     models: &TrialModels,
     threads: Option<usize>,
-    report: &(dyn Fn(usize, &TrialCounts) + Sync),
+    report: &(dyn Fn(usize, &TrialCounts, &ExperimentTrial) + Sync),
 ) -> ServiceResult<()> {
     let hand = Arc::new(
         UrdfHand::pptac()
@@ -511,7 +566,9 @@ fn run_slices(
                     let Some(slice) = slices.get(position) else {
                         return;
                     };
-                    let mut report = |counts: &TrialCounts| report(position, counts);
+                    let mut report = |counts: &TrialCounts, trial: &ExperimentTrial| {
+                        report(position, counts, trial)
+                    };
                     if let Err(error) = run_slice(plan, slice, models, &hand, &mut report) {
                         failure.lock().get_or_insert(error);
                     }
@@ -523,56 +580,131 @@ fn run_slices(
 }
 
 /// Runs the trials of `slice` on a private world of its own, reporting the slice's counts
-/// after each trial. Each trial starts on a world restarted for it
-/// (`SharedWorld::restart_for_trial`) with a controller seeded by its index in the cell, so
-/// that its outcome is the same whichever slice, thread or machine runs it.
+/// and the trial after each trial. Each trial starts on a world restarted for it on its scene
+/// (`SharedWorld::restart_for_trial`) with a controller seeded by its seed, so that its
+/// outcome is the same whichever slice, thread or machine runs it.
 fn run_slice(
     plan: &Plan,
     slice: &Slice,
     models: &TrialModels,
     hand: &Arc<UrdfHand>,
-    report: &mut dyn FnMut(&TrialCounts),
+    report: &mut dyn FnMut(&TrialCounts, &ExperimentTrial),
 ) -> ServiceResult<()> {
     let cell = &plan.cells[slice.cell];
-    let config = SimLabConfig {
-        terrain: cell.terrain.clone(),
-        sheet: cell.sheet.clone(),
-        seed: plan.seed,
-        ..SimLabConfig::default()
-    };
-    let lab = SimLab::new(&config, Arc::new(LabClock::stepped()), hand.clone());
+    let lab = private_lab(&cell.nominal, hand);
     let mut counts = TrialCounts::default();
     for trial in slice.trials.clone() {
-        let seed = plan.seed.wrapping_add(u64::from(trial));
-        let (q, wrist) = {
-            let mut world = lab.world().lock();
-            world.restart_for_trial(seed);
-            (
-                world.world.hand.position_rad,
-                world.world.arm.world_from_wrist,
-            )
-        };
-        let controller = build_controller(
-            cell.mode,
-            plan.settings.clone(),
-            models.kinematics.clone(),
-            &models.policies,
-            (&q, &wrist),
-            seed,
-            PolicyInference::Inline,
-        )?;
-        let outcome = run_sim_trial(lab.world(), controller, 120.0, plan.settings.timeout_s);
+        let (seed, scene) = plan.trial(cell, trial);
+        let result = run_trial(&lab, cell.mode, &plan.settings, models, (&scene, seed))?;
         counts.trials += 1;
-        if outcome.pinched && outcome.lifted_m >= SIM_SUCCESS_LIFT_M {
-            counts.successes += 1;
-        }
-        if outcome.verdict.aborted {
-            counts.aborted += 1;
-        }
-        counts.slips += outcome.slip_count;
-        report(&counts);
+        counts.successes += u32::from(result.success);
+        counts.aborted += u32::from(result.aborted);
+        counts.slips += result.slips;
+        let record = ExperimentTrial {
+            cell: slice.cell,
+            trial,
+            controller: cell.mode.name().to_owned(),
+            seed,
+            scene: serde_json::to_value(&scene)
+                .map_err(|error| ServiceError::Internal(format!("scene: {error}")))?,
+            ..result
+        };
+        report(&counts, &record);
     }
     Ok(())
+}
+
+/// A simulated lab of its own on a stepped clock, for trials its owner steps.
+fn private_lab(scene: &Scene, hand: &Arc<UrdfHand>) -> SimLab {
+    let config = SimLabConfig {
+        terrain: scene.terrain.clone(),
+        sheet: scene.sheet.clone(),
+        ..SimLabConfig::default()
+    };
+    SimLab::new(&config, Arc::new(LabClock::stepped()), hand.clone())
+}
+
+/// Runs one trial of `mode` on `lab`'s world restarted on `scene` with `seed`; answers what
+/// it gave (its cell, index, controller and scene left for the caller).
+fn run_trial(
+    lab: &SimLab,
+    mode: GraspMode,
+    settings: &GraspSettings,
+    models: &TrialModels,
+    (scene, seed): (&Scene, u64),
+) -> ServiceResult<ExperimentTrial> {
+    let (q, wrist) = {
+        let mut world = lab.world().lock();
+        world.world.set_scene(scene);
+        world.restart_for_trial(seed);
+        (
+            world.world.hand.position_rad,
+            world.world.arm.world_from_wrist,
+        )
+    };
+    let controller = build_controller(
+        mode,
+        settings.clone(),
+        models.kinematics.clone(),
+        &models.policies,
+        (&q, &wrist),
+        seed,
+        PolicyInference::Inline,
+    )?;
+    let outcome = run_sim_trial(lab.world(), controller, 120.0, settings.timeout_s);
+    Ok(ExperimentTrial {
+        cell: 0,
+        trial: 0,
+        controller: String::new(),
+        seed,
+        scene: serde_json::Value::Null,
+        success: outcome.pinched && outcome.lifted_m >= SIM_SUCCESS_LIFT_M,
+        aborted: outcome.verdict.aborted,
+        slips: outcome.slip_count,
+        lifted_mm: outcome.lifted_m * 1e3,
+    })
+}
+
+/// Runs trial `index` of `record` again, from what the record keeps (its cell's controller,
+/// the settings, the trial's scene and seed), and answers what it gave now: the same as the
+/// record's when the models and the sim are the ones it ran with.
+pub fn replay_trial(
+    record: &ExperimentRecord,
+    index: usize,
+    models: &TrialModels,
+) -> ServiceResult<ExperimentTrial> {
+    let kept = record.trials.get(index).ok_or_else(|| {
+        ServiceError::NotFound(format!(
+            "{} keeps {} trials; there is no trial {index}",
+            record.id,
+            record.trials.len()
+        ))
+    })?;
+    let unreadable =
+        |what: &str, error: serde_json::Error| ServiceError::BadRequest(format!("{what}: {error}"));
+    let mode: GraspMode = serde_json::from_value(kept.controller.clone().into())
+        .map_err(|error| unreadable("controller", error))?;
+    let settings: GraspSettings = serde_json::from_value(record.settings.clone())
+        .map_err(|error| unreadable("settings", error))?;
+    let scene: Scene =
+        serde_json::from_value(kept.scene.clone()).map_err(|error| unreadable("scene", error))?;
+    scene.validate().map_err(ServiceError::BadRequest)?;
+    if let Some(reason) = models.policies.unavailable_reason(mode) {
+        return Err(ServiceError::Unavailable(reason));
+    }
+    let hand = Arc::new(
+        UrdfHand::pptac()
+            .map_err(|error| ServiceError::Internal(format!("hand kinematics: {error}")))?,
+    );
+    let lab = private_lab(&scene, &hand);
+    let result = run_trial(&lab, mode, &settings, models, (&scene, kept.seed))?;
+    Ok(ExperimentTrial {
+        cell: kept.cell,
+        trial: kept.trial,
+        controller: kept.controller.clone(),
+        scene: kept.scene.clone(),
+        ..result
+    })
 }
 
 #[cfg(test)]
@@ -592,7 +724,10 @@ mod tests {
         };
         let (_, cells, _) = plan(&layers).unwrap();
         assert_eq!(
-            cells.iter().map(|c| c.sheet.layers).collect::<Vec<_>>(),
+            cells
+                .iter()
+                .map(|c| c.nominal.sheet.layers)
+                .collect::<Vec<_>>(),
             [1, 3, 5, 7]
         );
         let zero = ExperimentRequest {
@@ -600,6 +735,82 @@ mod tests {
             ..ExperimentRequest::default()
         };
         assert!(matches!(plan(&zero), Err(ServiceError::BadRequest(_))));
+    }
+
+    /// Starts `request` on a store in a fresh folder and waits for its end.
+    fn run_to_end(request: &ExperimentRequest, name: &str) -> ExperimentRecord {
+        let data = std::env::temp_dir().join(format!("pptac-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&data);
+        let experiments = Arc::new(Experiments::new(&data));
+        let models = Arc::new(crate::load_trial_models().unwrap());
+        let started = experiments.start(request, models).unwrap();
+        let record = loop {
+            let record = experiments.load(&started.id).unwrap();
+            if record.status != ExperimentStatus::Running {
+                break record;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(100));
+        };
+        let _ = std::fs::remove_dir_all(&data);
+        assert_eq!(record.status, ExperimentStatus::Done, "{record:?}");
+        record
+    }
+
+    #[test]
+    fn every_trial_draws_its_scene_and_replays_exactly_from_its_record() {
+        let request = ExperimentRequest {
+            controllers: Some(vec![GraspMode::ForceTracking, GraspMode::OpenLoop]),
+            materials: Some(vec![Material::Cloth]),
+            terrains: Some(vec![TerrainSpec::Book {
+                edge_x_m: 0.0,
+                yaw_deg: 0.0,
+            }]),
+            trials_per_cell: Some(2),
+            ..ExperimentRequest::default()
+        };
+        let record = run_to_end(&request, "replay");
+        assert_eq!(record.seeds, SeedSet::Evaluation);
+        assert!(record.randomised_scenes);
+        let cells_and_trials: Vec<(usize, u32)> =
+            record.trials.iter().map(|t| (t.cell, t.trial)).collect();
+        assert_eq!(cells_and_trials, [(0, 0), (0, 1), (1, 0), (1, 1)]);
+        let [a0, a1, b0, b1] = [0, 1, 2, 3].map(|i| &record.trials[i]);
+        assert_ne!(a0.scene, a1.scene, "two trials of a cell, two situations");
+        assert_eq!(
+            a0.scene, b0.scene,
+            "both controllers meet the same situation"
+        );
+        assert_eq!((a0.seed, a1.seed), (b0.seed, b1.seed));
+        assert_eq!(a0.controller, "force_tracking");
+        assert_eq!(b1.controller, "open_loop");
+        let models = crate::load_trial_models().unwrap();
+        for index in [1, 2] {
+            let again = replay_trial(&record, index, &models).unwrap();
+            assert_eq!(again, record.trials[index], "trial {index} replays exactly");
+        }
+        assert!(matches!(
+            replay_trial(&record, 4, &models),
+            Err(ServiceError::NotFound(_))
+        ));
+        // The development seeds are another set; fixed scenes repeat the nominal one.
+        let development = plan_of(&ExperimentRequest {
+            seeds: Some(SeedSet::Development),
+            ..request.clone()
+        });
+        let evaluation = plan_of(&request);
+        let cell = &evaluation.cells[0];
+        assert_ne!(development.trial(cell, 0), evaluation.trial(cell, 0));
+        let fixed = plan_of(&ExperimentRequest {
+            randomise_scenes: Some(false),
+            ..request
+        });
+        assert_eq!(fixed.trial(cell, 1).1, cell.nominal);
+    }
+
+    /// The plan of `request` with the committed models' kinematics.
+    fn plan_of(request: &ExperimentRequest) -> Plan {
+        let models = crate::load_trial_models().unwrap();
+        prepare(request, &models).unwrap().1
     }
 
     #[test]

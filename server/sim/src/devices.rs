@@ -580,8 +580,10 @@ fn terrain_field(
     let world_from_sensor = contact.world_from_sensor;
     let centre = world_from_sensor.translation.vector;
     let reach_m = world.dome().bounding_radius_mm * 1e-3;
-    let highest_m =
-        world.terrain().max_height_near_m(centre.x, reach_m) + world.sheet().thickness_m();
+    let highest_m = world
+        .terrain()
+        .max_height_near_m(centre.x, centre.y, reach_m)
+        + world.sheet().thickness_m();
     // A dome holding the fold is also pressed across the fold's plane: only the points on
     // its far side can be.
     let fold = world.fold_half_space_sensor_mm(sensor, &world_from_sensor);

@@ -13,6 +13,7 @@ mod hand_model;
 mod lab;
 mod material;
 mod optics;
+mod scene;
 mod sheet;
 pub mod slip;
 pub mod slip_dataset;
@@ -28,10 +29,11 @@ pub use devices::{
 };
 pub use hand_model::{FingertipKinematics, UrdfHand};
 pub use lab::{JIG_PIN_RADIUS_MM, SimLab, SimLabConfig};
-pub use material::{Material, MaterialProperties, SheetSpec};
+pub use material::{Material, MaterialProperties, SheetFriction, SheetSpec};
 pub use optics::{
     DarkeningLaw, IndentationField, NoiseTable, OpticsParams, SensorOptics, rtac_intrinsics,
 };
+pub use scene::{HandStart, Scene, SceneSpread, mix_seed};
 pub use sheet::{
     DOME_STIFFNESS_N_PER_MM, PINCH_COMPRESSION_M, SheetState, SheetStep, buckling_resistance_n,
 };

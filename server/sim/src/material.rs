@@ -107,7 +107,34 @@ pub struct SheetSpec {
     #[serde(default = "default_size")]
     #[cfg_attr(feature = "openapi", schema(schema_with = size_m_schema))]
     pub size_m: [f64; 2],
+    /// Rotation of the sheet about the vertical through its centre, degrees, -180..=180
+    /// (0: its sides along world x and y).
+    #[serde(default)]
+    #[cfg_attr(feature = "openapi", schema(minimum = -180, maximum = 180))]
+    pub yaw_deg: f64,
+    /// Static friction of the dome on this sheet, 0.05..=2, in place of the material's
+    /// (a randomised trial's drawn value); `None`: the material's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(minimum = 0.05, maximum = 2))]
+    pub friction_fingertip: Option<f64>,
+    /// Static friction of this sheet on the terrain, 0.05..=2, in place of the material's;
+    /// `None`: the material's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(minimum = 0.05, maximum = 2))]
+    pub friction_terrain: Option<f64>,
 }
+
+/// Static friction coefficients of a sheet where it touches, dimensionless.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SheetFriction {
+    /// Silicone dome on the sheet.
+    pub fingertip: f64,
+    /// Sheet on the terrain.
+    pub terrain: f64,
+}
+
+/// Range a friction coefficient may be given in.
+const FRICTION_RANGE: std::ops::RangeInclusive<f64> = 0.05..=2.0;
 
 #[cfg(feature = "openapi")]
 fn centre_m_schema() -> utoipa::openapi::schema::ArrayBuilder {
@@ -134,6 +161,9 @@ impl Default for SheetSpec {
             layers: 1,
             centre_m: [0.0, 0.0],
             size_m: default_size(),
+            yaw_deg: 0.0,
+            friction_fingertip: None,
+            friction_terrain: None,
         }
     }
 }
@@ -163,7 +193,36 @@ impl SheetSpec {
                 self.centre_m
             ));
         }
+        if !(-180.0..=180.0).contains(&self.yaw_deg) {
+            return Err(format!(
+                "sheet.yaw_deg must be within -180..=180 degrees, got {}",
+                self.yaw_deg
+            ));
+        }
+        for (field, value) in [
+            ("friction_fingertip", self.friction_fingertip),
+            ("friction_terrain", self.friction_terrain),
+        ] {
+            if let Some(value) = value
+                && !FRICTION_RANGE.contains(&value)
+            {
+                return Err(format!(
+                    "sheet.{field} must be within 0.05..=2, got {value}"
+                ));
+            }
+        }
         Ok(())
+    }
+
+    /// The friction coefficients in force: the drawn ones where given, else the material's.
+    pub fn friction(&self) -> SheetFriction {
+        let properties = self.material.properties();
+        SheetFriction {
+            fingertip: self
+                .friction_fingertip
+                .unwrap_or(properties.friction_fingertip),
+            terrain: self.friction_terrain.unwrap_or(properties.friction_terrain),
+        }
     }
 
     /// Total thickness of the stack, metres.
@@ -173,7 +232,11 @@ impl SheetSpec {
 
     /// Whether the sheet covers world (x, y).
     pub fn covers(&self, x_m: f64, y_m: f64) -> bool {
-        (x_m - self.centre_m[0]).abs() <= self.size_m[0] * 0.5
-            && (y_m - self.centre_m[1]).abs() <= self.size_m[1] * 0.5
+        let (sin, cos) = self.yaw_deg.to_radians().sin_cos();
+        let (dx, dy) = (x_m - self.centre_m[0], y_m - self.centre_m[1]);
+        // The point in the sheet's own axes.
+        let along_x = cos * dx + sin * dy;
+        let along_y = -sin * dx + cos * dy;
+        along_x.abs() <= self.size_m[0] * 0.5 && along_y.abs() <= self.size_m[1] * 0.5
     }
 }

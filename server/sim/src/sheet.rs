@@ -100,7 +100,7 @@ impl SheetState {
             surface_z_m,
             dt_s,
         } = *input;
-        let properties = sheet.material.properties();
+        let friction = sheet.friction();
         let velocity: [Vector2<f64>; 4] = std::array::from_fn(|f| {
             (centres_m[f].coords.xy() - previous_centres_m[f].coords.xy()) / dt_s
         });
@@ -110,7 +110,7 @@ impl SheetState {
             return;
         }
         let touching = indentation_mm.map(|d| d > 0.0);
-        let grip_margin = (properties.friction_fingertip - properties.friction_terrain).max(0.0);
+        let grip_margin = (friction.fingertip - friction.terrain).max(0.0);
         let side_capacity = |members: &[Finger]| -> f64 {
             members
                 .iter()
@@ -318,6 +318,19 @@ mod tests {
         // Sliding over it: the sheet moves backwards relative to the thumb (-x).
         assert!(state.slip_velocity_world_m_s[0][0] < -0.004);
         assert!(buckling_resistance_n(&seven) > 100.0 * buckling_resistance_n(&one));
+    }
+
+    #[test]
+    fn drawn_friction_decides_whether_a_side_drags() {
+        // Paper dragged at 1.5 mm with its own friction; the same sheet with a dome friction
+        // only a little above its terrain friction slips.
+        let drawn = SheetSpec {
+            friction_fingertip: Some(0.36),
+            ..sheet(Material::Paper, 1)
+        };
+        let mut state = SheetState::new(&drawn);
+        closing_step(&mut state, &drawn, 1.5, 0.0);
+        assert!(state.gripping.iter().all(|&g| !g), "{state:?}");
     }
 
     #[test]

@@ -26,12 +26,17 @@ pub enum TerrainSpec {
         #[cfg_attr(feature = "openapi", schema(minimum = 0, maximum = 30))]
         angle_deg: f64,
     },
-    /// A 2 cm book on the table, covering x >= `edge_x_m`.
+    /// A 2 cm book on the table, covering the side of its near edge towards +x: the edge runs
+    /// through world (`edge_x_m`, 0) along world y turned by `yaw_deg`.
     Book {
-        /// World x of the book's near edge, metres, -0.2..=0.2.
+        /// World x of the book's near edge at y = 0, metres, -0.2..=0.2.
         #[serde(default)]
         #[cfg_attr(feature = "openapi", schema(minimum = -0.2, maximum = 0.2))]
         edge_x_m: f64,
+        /// Rotation of the edge about the vertical, degrees, -45..=45 (0: along world y).
+        #[serde(default)]
+        #[cfg_attr(feature = "openapi", schema(minimum = -45, maximum = 45))]
+        yaw_deg: f64,
     },
     /// Random curvature: a bicubic spline through control points every 5 cm with heights
     /// uniform in [0, 3] cm, drawn from `seed`.
@@ -54,8 +59,11 @@ impl TerrainSpec {
             TerrainSpec::Slope { angle_deg } if !(0.0..=30.0).contains(angle_deg) => Err(format!(
                 "terrain.angle_deg must be within 0..=30 degrees, got {angle_deg}"
             )),
-            TerrainSpec::Book { edge_x_m } if !(-0.2..=0.2).contains(edge_x_m) => Err(format!(
+            TerrainSpec::Book { edge_x_m, .. } if !(-0.2..=0.2).contains(edge_x_m) => Err(format!(
                 "terrain.edge_x_m must be within -0.2..=0.2 m, got {edge_x_m}"
+            )),
+            TerrainSpec::Book { yaw_deg, .. } if !(-45.0..=45.0).contains(yaw_deg) => Err(format!(
+                "terrain.yaw_deg must be within -45..=45 degrees, got {yaw_deg}"
             )),
             TerrainSpec::Spline { seed } if i64::try_from(*seed).is_err() => Err(format!(
                 "terrain.seed must be within 0..={}, got {seed}",
@@ -71,6 +79,8 @@ impl TerrainSpec {
 pub struct Terrain {
     spec: TerrainSpec,
     slope: f64,
+    /// The book edge's unit normal towards the book, world x-y (book terrains only).
+    book_normal: [f64; 2],
     spline_heights_m: Vec<f64>,
 }
 
@@ -90,9 +100,17 @@ impl Terrain {
             }
             _ => Vec::new(),
         };
+        let book_normal = match spec {
+            TerrainSpec::Book { yaw_deg, .. } => {
+                let (sin, cos) = yaw_deg.to_radians().sin_cos();
+                [cos, sin]
+            }
+            _ => [1.0, 0.0],
+        };
         Self {
             spec,
             slope,
+            book_normal,
             spline_heights_m,
         }
     }
@@ -107,8 +125,8 @@ impl Terrain {
         match self.spec {
             TerrainSpec::Plane => 0.0,
             TerrainSpec::Slope { .. } => x_m * self.slope,
-            TerrainSpec::Book { edge_x_m } => {
-                if x_m >= edge_x_m {
+            TerrainSpec::Book { edge_x_m, .. } => {
+                if self.past_book_edge_m(edge_x_m, x_m, y_m) >= 0.0 {
                     BOOK_HEIGHT_M
                 } else {
                     0.0
@@ -118,14 +136,14 @@ impl Terrain {
         }
     }
 
-    /// The highest point of the terrain within `radius_m` of world x (any y), metres. Used to skip
-    /// contact work for fingertips that are clearly in the air.
-    pub fn max_height_near_m(&self, x_m: f64, radius_m: f64) -> f64 {
+    /// The highest point of the terrain within `radius_m` of world (x, y), metres (or higher).
+    /// Used to skip contact work for fingertips that are clearly in the air.
+    pub fn max_height_near_m(&self, x_m: f64, y_m: f64, radius_m: f64) -> f64 {
         match self.spec {
             TerrainSpec::Plane => 0.0,
             TerrainSpec::Slope { .. } => (x_m + radius_m) * self.slope.max(0.0),
-            TerrainSpec::Book { edge_x_m } => {
-                if x_m + radius_m >= edge_x_m {
+            TerrainSpec::Book { edge_x_m, .. } => {
+                if self.past_book_edge_m(edge_x_m, x_m, y_m) + radius_m >= 0.0 {
                     BOOK_HEIGHT_M
                 } else {
                     0.0
@@ -134,6 +152,12 @@ impl Terrain {
             // Catmull-Rom overshoots its control points by at most a quarter of the span.
             TerrainSpec::Spline { .. } => SPLINE_MAX_HEIGHT_M * 1.25,
         }
+    }
+
+    /// Signed distance of world (x, y) past the book's near edge towards the book, metres.
+    fn past_book_edge_m(&self, edge_x_m: f64, x_m: f64, y_m: f64) -> f64 {
+        let [nx, ny] = self.book_normal;
+        (x_m - edge_x_m) * nx + y_m * ny
     }
 
     fn spline_height_m(&self, x_m: f64, y_m: f64) -> f64 {
@@ -188,9 +212,20 @@ mod tests {
         assert_eq!(Terrain::new(TerrainSpec::Plane).height_m(0.1, -0.2), 0.0);
         let slope = Terrain::new(TerrainSpec::Slope { angle_deg: 10.0 });
         assert!((slope.height_m(0.1, 0.0) - 0.1 * 10f64.to_radians().tan()).abs() < 1e-12);
-        let book = Terrain::new(TerrainSpec::Book { edge_x_m: 0.0 });
+        let book = Terrain::new(TerrainSpec::Book {
+            edge_x_m: 0.0,
+            yaw_deg: 0.0,
+        });
         assert_eq!(book.height_m(-0.01, 0.0), 0.0);
         assert_eq!(book.height_m(0.01, 0.0), BOOK_HEIGHT_M);
+        // An edge turned by 30 degrees: at y = 0.1 it lies at x = -0.1 tan 30 = -0.0577.
+        let turned = Terrain::new(TerrainSpec::Book {
+            edge_x_m: 0.0,
+            yaw_deg: 30.0,
+        });
+        assert_eq!(turned.height_m(-0.055, 0.1), BOOK_HEIGHT_M);
+        assert_eq!(turned.height_m(-0.060, 0.1), 0.0);
+        assert_eq!(turned.max_height_near_m(-0.060, 0.1, 0.003), BOOK_HEIGHT_M);
     }
 
     #[test]

@@ -2,13 +2,14 @@
 
 use std::sync::Arc;
 
-use nalgebra::{Isometry3, Point3, Translation3, Vector3};
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use pptac_devices::{ArmFault, Finger, JOINT_COUNT, JOINTS, JointVector, LabTime, clamp_to_limits};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::hand_model::FingertipKinematics;
 use crate::material::SheetSpec;
+use crate::scene::{HandStart, Scene};
 use crate::sheet::{SheetState, SheetStep};
 use crate::terrain::{Terrain, TerrainSpec};
 
@@ -188,6 +189,7 @@ pub struct SimWorld {
     time: LabTime,
     terrain: Terrain,
     sheet: SheetSpec,
+    hand_start: HandStart,
     motor: MotorModel,
     arm_model: ArmModel,
     kinematics: Arc<dyn FingertipKinematics>,
@@ -248,6 +250,7 @@ impl SimWorld {
             time: LabTime(0),
             terrain: Terrain::new(terrain),
             sheet: sheet.clone(),
+            hand_start: HandStart::default(),
             motor: MotorModel::default(),
             arm_model: ArmModel::default(),
             kinematics,
@@ -294,11 +297,22 @@ impl SimWorld {
         &self.sheet
     }
 
-    /// Replaces terrain and sheet (the grasp panel's sim settings).
-    pub fn set_scene(&mut self, terrain: TerrainSpec, sheet: SheetSpec) {
-        self.terrain = Terrain::new(terrain);
-        self.sheet_state = SheetState::new(&sheet);
-        self.sheet = sheet;
+    /// The scene: terrain, sheet and where the hand starts a trial.
+    pub fn scene(&self) -> Scene {
+        Scene {
+            terrain: self.terrain.spec().clone(),
+            sheet: self.sheet.clone(),
+            hand_start: self.hand_start,
+        }
+    }
+
+    /// Replaces the scene (the grasp panel's sim settings, a trial's drawn scene); the hand
+    /// goes to its new start at the next [`reset_for_trial`](Self::reset_for_trial).
+    pub fn set_scene(&mut self, scene: &Scene) {
+        self.terrain = Terrain::new(scene.terrain.clone());
+        self.sheet_state = SheetState::new(&scene.sheet);
+        self.sheet = scene.sheet.clone();
+        self.hand_start = scene.hand_start;
         self.contacts = self.compute_contacts(&self.hand.position_rad, &self.arm.world_from_wrist);
     }
 
@@ -319,17 +333,22 @@ impl SimWorld {
         self.reset_for_trial();
     }
 
-    /// Puts the hand back in its ready pose at rest, its lowest dome `HOME_CLEARANCE_M` above
-    /// the highest terrain under the hand, and lays the sheet flat again: the start of a trial.
+    /// Puts the hand back in its ready pose at rest at the scene's hand start, its lowest dome
+    /// `HOME_CLEARANCE_M` above the highest terrain under the hand, and lays the sheet flat
+    /// again: the start of a trial.
     pub fn reset_for_trial(&mut self) {
-        let home = home_wrist_pose(self.kinematics.as_ref(), &self.dome);
+        let start = self.hand_start;
+        // The home pose has the domes' centre over the origin: turn about it, then move.
+        let home = Translation3::new(start.offset_m[0], start.offset_m[1], 0.0)
+            * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), start.yaw_deg.to_radians())
+            * home_wrist_pose(self.kinematics.as_ref(), &self.dome);
         let sensors = self.kinematics.world_from_sensors(&home, &READY_POSE_RAD);
         let reach_m = 0.06;
         let highest_m = sensors
             .iter()
             .map(|pose| {
                 let origin = pose.translation.vector;
-                self.terrain.max_height_near_m(origin.x, reach_m)
+                self.terrain.max_height_near_m(origin.x, origin.y, reach_m)
             })
             .fold(0.0, f64::max)
             + self.sheet.thickness_m();
@@ -560,8 +579,8 @@ impl SimWorld {
             sensor += 1;
             let origin = world_from_sensor.translation.vector;
             let reach_m = self.dome.bounding_radius_mm * 1e-3;
-            let highest =
-                self.terrain.max_height_near_m(origin.x, reach_m) + self.sheet.thickness_m();
+            let highest = self.terrain.max_height_near_m(origin.x, origin.y, reach_m)
+                + self.sheet.thickness_m();
             let terrain_mm = if origin.z - reach_m > highest {
                 0.0
             } else {

@@ -2,7 +2,8 @@
 //! `POST /api/experiments`), prints progress and the table, and keeps the record in the data
 //! folder, where a later `pptac serve` lists it. `--shard I/N` runs one part of the plan's
 //! trials and writes a shard record; `pptac experiment merge` makes the experiment record of
-//! all the parts (docs/scale-out.md).
+//! all the parts (docs/scale-out.md); `pptac experiment replay` runs one trial of a record again
+//! from the scene and seed it keeps.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -39,9 +40,15 @@ pub struct ExperimentArgs {
     /// Target deformation depth, mm.
     #[arg(long)]
     pub target_depth_mm: Option<f64>,
-    /// Seed of the sim's noise.
+    /// Seed of the trials' scenes and noise.
     #[arg(long)]
     pub seed: Option<u64>,
+    /// `evaluation` (default: for reporting) or `development` (for choosing settings).
+    #[arg(long)]
+    pub seeds: Option<String>,
+    /// Run every trial of a cell on the cell's nominal scene instead of a drawn one.
+    #[arg(long)]
+    pub fixed_scenes: bool,
     /// Grasp settings as JSON, the `settings` of the request (unnamed fields keep their
     /// defaults), e.g. `{"policy_execute_frames": 5}`.
     #[arg(long, value_name = "JSON")]
@@ -67,6 +74,23 @@ pub enum ExperimentCommand {
     /// Merge the shard records of one experiment (every part I/N once) into its experiment
     /// record, kept in the data folder under a fresh id, and print its table.
     Merge(MergeArgs),
+    /// Run one trial of an experiment record again from the scene and seed it keeps, and
+    /// say whether it gives what the record says.
+    Replay(ReplayArgs),
+}
+
+/// Options of `pptac experiment replay`.
+#[derive(Debug, clap::Args)]
+pub struct ReplayArgs {
+    /// The experiment: a record file, or an id in the data folder (`experiment-000003`).
+    #[arg(value_name = "EXPERIMENT")]
+    pub experiment: String,
+    /// Position of the trial in the record's `trials`.
+    #[arg(long)]
+    pub trial: usize,
+    /// Data folder the id is looked up in (default as for `serve`).
+    #[arg(long, value_name = "DIR")]
+    pub data: Option<PathBuf>,
 }
 
 /// Options of `pptac experiment merge`.
@@ -82,8 +106,10 @@ pub struct MergeArgs {
 
 /// Runs the protocol (or one shard of it) to its end and prints the table, or merges shards.
 pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
-    if let Some(ExperimentCommand::Merge(merge_args)) = &args.command {
-        return merge(merge_args);
+    match &args.command {
+        Some(ExperimentCommand::Merge(merge_args)) => return merge(merge_args),
+        Some(ExperimentCommand::Replay(replay_args)) => return replay(replay_args),
+        None => {}
     }
     let request = request_of(&args)?;
     let data = args
@@ -140,6 +166,10 @@ fn request_of(args: &ExperimentArgs) -> anyhow::Result<ExperimentRequest> {
     set("trials_per_cell", serde_json::json!(args.trials_per_cell));
     set("target_depth_mm", serde_json::json!(args.target_depth_mm));
     set("seed", serde_json::json!(args.seed));
+    set("seeds", serde_json::json!(args.seeds));
+    if args.fixed_scenes {
+        set("randomise_scenes", serde_json::json!(false));
+    }
     for (name, json) in [("terrains", &args.terrains), ("settings", &args.settings)] {
         if let Some(json) = json {
             let value =
@@ -202,6 +232,49 @@ fn merge(args: &MergeArgs) -> anyhow::Result<()> {
         data.join("experiments").display()
     );
     print_table(&record);
+    Ok(())
+}
+
+/// `pptac experiment replay`: prints the trial's scene, what the record says and what the run
+/// gave now; fails when they differ.
+fn replay(args: &ReplayArgs) -> anyhow::Result<()> {
+    let path = Path::new(&args.experiment);
+    let record: ExperimentRecord = if path.is_file() {
+        pptac_services::store::read_json(path)?
+            .with_context(|| format!("no experiment record at {}", path.display()))?
+    } else {
+        let data = args
+            .data
+            .clone()
+            .unwrap_or_else(pptac_services::store::default_data_dir);
+        Experiments::new(&data).load(&args.experiment)?
+    };
+    let models = pptac_services::load_trial_models()?;
+    let again = pptac_services::experiments::replay_trial(&record, args.trial, &models)?;
+    let kept = &record.trials[args.trial];
+    eprintln!(
+        "{} trial {} (cell {}, trial {} of the cell, {}, seed {}, {} seeds)",
+        record.id,
+        args.trial,
+        kept.cell,
+        kept.trial,
+        kept.controller,
+        kept.seed,
+        record.seeds.as_str()
+    );
+    println!("scene: {}", kept.scene);
+    let summary = |trial: &pptac_protocol::ExperimentTrial| {
+        format!(
+            "success {}, aborted {}, slips {}, lifted {:.1} mm",
+            trial.success, trial.aborted, trial.slips, trial.lifted_mm
+        )
+    };
+    println!("recorded: {}", summary(kept));
+    println!("replayed: {}", summary(&again));
+    if again != *kept {
+        anyhow::bail!("the replay differs from the record (other models or another pptac?)");
+    }
+    println!("the replay gives what the record says");
     Ok(())
 }
 

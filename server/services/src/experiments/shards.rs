@@ -6,7 +6,9 @@ use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::Instant;
 
 use parking_lot::Mutex;
-use pptac_protocol::{ExperimentRecord, ExperimentStatus, PAPER_OVERALL_SUCCESS_RATE, Shard};
+use pptac_protocol::{
+    ExperimentRecord, ExperimentStatus, ExperimentTrial, PAPER_OVERALL_SUCCESS_RATE, Shard,
+};
 use serde::{Deserialize, Serialize};
 
 use super::{ExperimentRequest, RUNNER, TrialCounts, plan, prepare, run_slices, shard_slices};
@@ -14,7 +16,7 @@ use crate::error::{ServiceError, ServiceResult};
 use crate::trials::TrialModels;
 
 /// Name and version of the shard record's format (its `format`).
-pub const SHARD_FORMAT: &str = "pptac-experiment-shard-v1";
+pub const SHARD_FORMAT: &str = "pptac-experiment-shard-v2";
 
 /// What one shard of an experiment ran: its part of the plan's trials, as counts per cell.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -32,6 +34,10 @@ pub struct ShardRecord {
     pub elapsed_s: f64,
     /// Its trials, cell by cell in the order it ran them.
     pub slices: Vec<SliceCounts>,
+    /// The grasp settings its trials ran with.
+    pub settings: serde_json::Value,
+    /// Each of its trials, by cell and index.
+    pub trials: Vec<ExperimentTrial>,
 }
 
 /// The trials of one cell a shard ran, and what they gave.
@@ -63,6 +69,7 @@ pub fn run_shard(
     let slices = shard_slices(&plan.cells, plan.trials, shard);
     let shard_trials = slices.iter().map(|slice| slice.trials.len() as u32).sum();
     let counts = Mutex::new(vec![TrialCounts::default(); slices.len()]);
+    let finished = Mutex::new(Vec::new());
     let done = AtomicU32::new(0);
     progress(0, shard_trials);
     run_slices(
@@ -70,11 +77,14 @@ pub fn run_shard(
         &slices,
         models,
         threads,
-        &|position, slice_counts| {
+        &|position, slice_counts, trial| {
             counts.lock()[position] = *slice_counts;
+            finished.lock().push(trial.clone());
             progress(done.fetch_add(1, Ordering::Relaxed) + 1, shard_trials);
         },
     )?;
+    let mut trials = finished.into_inner();
+    trials.sort_by_key(|trial: &ExperimentTrial| (trial.cell, trial.trial));
     Ok(ShardRecord {
         format: SHARD_FORMAT.to_owned(),
         request: request.clone(),
@@ -90,6 +100,9 @@ pub fn run_shard(
                 counts,
             })
             .collect(),
+        settings: serde_json::to_value(&plan.settings)
+            .map_err(|error| ServiceError::Internal(format!("settings: {error}")))?,
+        trials,
     })
 }
 
@@ -125,9 +138,15 @@ pub fn merge_shards(shards: &[ShardRecord]) -> ServiceResult<ExperimentRecord> {
         for slice in &record.slices {
             totals[slice.cell].add(&slice.counts);
         }
+        if record.settings != first.settings {
+            return Err(ServiceError::BadRequest(format!(
+                "shard {} ran with other settings than shard {}",
+                record.shard, first.shard
+            )));
+        }
     }
     let total_trials = cells.len() as u32 * trials;
-    Ok(ExperimentRecord {
+    let mut merged = ExperimentRecord {
         id: String::new(),
         status: ExperimentStatus::Done,
         protocol,
@@ -146,7 +165,16 @@ pub fn merge_shards(shards: &[ShardRecord]) -> ServiceResult<ExperimentRecord> {
             .map(|record| record.elapsed_s)
             .fold(0.0, f64::max),
         error: None,
-    })
+        seeds: first.request.seeds.unwrap_or_default(),
+        seed: first.request.seed.unwrap_or(1),
+        randomised_scenes: first.request.randomise_scenes.unwrap_or(true),
+        settings: first.settings.clone(),
+        trials: Vec::new(),
+    };
+    for trial in shards.iter().flat_map(|record| &record.trials) {
+        merged.add_trial(trial.clone());
+    }
+    Ok(merged)
 }
 
 /// Refuses a set of records that is not shards `0/N` to `N-1/N` of `first`'s experiment,
@@ -294,6 +322,8 @@ mod tests {
                         },
                     })
                     .collect(),
+                settings: serde_json::Value::Null,
+                trials: Vec::new(),
             })
             .collect()
     }

@@ -14,14 +14,13 @@ use pptac_kinematics::HandKinematics;
 use pptac_lab::{ActiveTrial, LoopCommand, TrialFinish};
 use pptac_protocol::TrialStatus;
 use pptac_recorder::StreamSelection;
+use pptac_sim::Scene;
 use serde::Serialize;
 use utoipa::ToSchema;
 
 pub use controllers::{build_controller, training_wrist_xy_m, trial_settings};
 pub use policy::{InlinePredictor, PolicyInference, PolicyModels, PolicyPredictor};
-pub use record::{
-    GraspRequest, SIM_SUCCESS_LIFT_M, TrialRecord, TrialScene, phase_timings, sim_outcome,
-};
+pub use record::{GraspRequest, SIM_SUCCESS_LIFT_M, TrialRecord, phase_timings, sim_outcome};
 
 use crate::Services;
 use crate::error::{ServiceError, ServiceResult};
@@ -147,7 +146,10 @@ impl Services {
         // The id is reserved before the sim's world changes: a refused trial leaves the
         // running one's world alone.
         let id = self.trials.begin()?;
-        let started = self.hand_over_trial(&id, request.record, mode, settings, scene);
+        let seed = request
+            .seed
+            .unwrap_or_else(|| id.trim_start_matches("trial-").parse::<u64>().unwrap_or(0));
+        let started = self.hand_over_trial(&id, request.record, mode, settings, (scene, seed));
         if started.is_err() {
             self.trials.end(&id);
         }
@@ -155,34 +157,47 @@ impl Services {
     }
 
     /// The scene a request asks for (checked), or `None` off the sim.
-    fn trial_scene(&self, request: &GraspRequest) -> ServiceResult<Option<TrialScene>> {
+    fn trial_scene(&self, request: &GraspRequest) -> ServiceResult<Option<Scene>> {
+        let parts_named =
+            request.material.is_some() || request.layers.is_some() || request.terrain.is_some();
         let Some(sim) = &self.sim else {
-            if request.material.is_some() || request.layers.is_some() || request.terrain.is_some() {
+            if parts_named || request.scene.is_some() {
                 return Err(ServiceError::BadRequest(
-                    "material, layers and terrain: only the simulated lab takes them".into(),
+                    "scene, material, layers and terrain: only the simulated lab takes them".into(),
                 ));
             }
             return Ok(None);
         };
-        let shared = sim.world().lock();
-        let mut sheet = shared.world.sheet().clone();
+        if let Some(scene) = &request.scene {
+            if parts_named {
+                return Err(ServiceError::BadRequest(
+                    "scene: give the whole scene or material, layers and terrain, not both".into(),
+                ));
+            }
+            scene
+                .validate()
+                .map_err(|error| ServiceError::BadRequest(format!("scene: {error}")))?;
+            return Ok(Some(scene.clone()));
+        }
+        let mut scene = sim.world().lock().world.scene();
         if let Some(material) = request.material {
-            sheet.material = material;
+            scene.sheet.material = material;
         }
         if let Some(layers) = request.layers {
-            sheet.layers = layers;
+            scene.sheet.layers = layers;
         }
-        let terrain = request
+        if let Some(terrain) = &request.terrain {
+            scene.terrain = terrain.clone();
+        }
+        scene
             .terrain
-            .clone()
-            .unwrap_or_else(|| shared.world.terrain().spec().clone());
-        terrain
             .validate()
             .map_err(|error| ServiceError::BadRequest(format!("terrain: {error}")))?;
-        sheet
+        scene
+            .sheet
             .validate()
             .map_err(|error| ServiceError::BadRequest(format!("layers: {error}")))?;
-        Ok(Some(TrialScene { terrain, sheet }))
+        Ok(Some(scene))
     }
 
     /// Sets the scene, builds the controller from the hand's pose, saves the first record and
@@ -193,14 +208,12 @@ impl Services {
         record_it: bool,
         mode: pptac_grasp::GraspMode,
         settings: pptac_grasp::GraspSettings,
-        scene: Option<TrialScene>,
+        (scene, seed): (Option<Scene>, u64),
     ) -> ServiceResult<GraspStarted> {
         let (q, wrist) = match (&self.sim, &scene) {
             (Some(sim), Some(scene)) => {
                 let mut shared = sim.world().lock();
-                shared
-                    .world
-                    .set_scene(scene.terrain.clone(), scene.sheet.clone());
+                shared.world.set_scene(scene);
                 shared.world.reset_for_trial();
                 (
                     shared.world.hand.position_rad,
@@ -219,7 +232,6 @@ impl Services {
                 )
             }
         };
-        let seed = id.trim_start_matches("trial-").parse::<u64>().unwrap_or(0);
         let controller = build_controller(
             mode,
             settings.clone(),
@@ -240,6 +252,7 @@ impl Services {
             final_target_depth_mm: settings.target_depth_mm,
             settings,
             scene,
+            seed,
             started_at: utc_now_iso8601(),
             status: TrialStatus::Running,
             verdict: None,
@@ -362,6 +375,7 @@ mod tests {
             controller: GraspMode::ForceTracking,
             settings: GraspSettings::default(),
             scene: None,
+            seed: 1,
             started_at: "2026-12-13T00:00:00Z".into(),
             status: TrialStatus::Done,
             verdict: None,

@@ -2,7 +2,7 @@
 
 use pptac_grasp::{GraspEvent, GraspMode, GraspSettings, Verdict};
 use pptac_protocol::{PhaseTiming, SimOutcome, TrialStatus};
-use pptac_sim::{Material, SheetSpec, SimLab, TerrainSpec};
+use pptac_sim::{Material, Scene, SimLab, TerrainSpec};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
@@ -27,6 +27,12 @@ pub struct GraspRequest {
     /// Sim only: the terrain, e.g. `{"kind": "slope", "angle_deg": 10}`.
     #[schema(value_type = Option<Object>)]
     pub terrain: Option<TerrainSpec>,
+    /// Sim only: the whole scene (terrain, sheet, hand start), e.g. a trial's drawn scene
+    /// from an experiment record to run it again; not with `material`, `layers` or `terrain`.
+    pub scene: Option<Scene>,
+    /// Seed of the controller's random stream (the policy's noise; default: the trial's
+    /// number), e.g. an experiment trial's `seed`.
+    pub seed: Option<u64>,
     /// Record the trial (default true; skipped with a note when another recording runs).
     #[serde(default = "yes")]
     pub record: bool,
@@ -38,17 +44,6 @@ fn default_mode() -> GraspMode {
 
 fn yes() -> bool {
     true
-}
-
-/// The simulated scene a trial ran on.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, ToSchema)]
-pub struct TrialScene {
-    /// Terrain.
-    #[schema(value_type = Object)]
-    pub terrain: TerrainSpec,
-    /// Sheet.
-    #[schema(value_type = Object)]
-    pub sheet: SheetSpec,
 }
 
 /// One trial, as `GET /api/trials/{id}` returns it and `<data>/trials/<id>.json` keeps it.
@@ -63,7 +58,10 @@ pub struct TrialRecord {
     #[schema(value_type = Object)]
     pub settings: GraspSettings,
     /// The simulated scene, on the sim.
-    pub scene: Option<TrialScene>,
+    pub scene: Option<Scene>,
+    /// Seed of the controller's random stream.
+    #[serde(default)]
+    pub seed: u64,
     /// Start, ISO 8601 UTC.
     pub started_at: String,
     /// Where it stands.
