@@ -278,3 +278,56 @@ fn pptac_experiment_runs_a_protocol_without_a_server() {
             .is_file()
     );
 }
+
+#[tokio::test]
+async fn an_experiment_trials_scene_and_seed_run_on_the_live_lab() {
+    let _turn = ONE_AT_A_TIME.lock().await;
+    let lab = LabServer::start(&[]);
+    let scene = json!({
+        "terrain": {"kind": "book", "edge_x_m": 0.01, "yaw_deg": 10.0},
+        "sheet": {"material": "cloth", "layers": 1, "size_m": [0.297, 0.21],
+                  "centre_m": [0.01, -0.005], "yaw_deg": -7.0,
+                  "friction_fingertip": 0.9, "friction_terrain": 0.55},
+        "hand_start": {"offset_m": [0.004, 0.002], "yaw_deg": 3.0},
+    });
+    let (status, refused) = lab
+        .post(
+            "/api/grasp",
+            json!({"controller": "force_tracking", "scene": scene, "material": "paper"}),
+        )
+        .await;
+    assert_eq!(status, 400, "a scene and a material at once: {refused}");
+    let (status, refused) = lab
+        .post(
+            "/api/grasp",
+            json!({"controller": "force_tracking", "scene": {"hand_start": {"yaw_deg": 90}}}),
+        )
+        .await;
+    assert_eq!(status, 400, "{refused}");
+    assert!(
+        refused["detail"].to_string().contains("hand_start.yaw_deg"),
+        "{refused}"
+    );
+    let (status, started) = lab
+        .post(
+            "/api/grasp",
+            json!({"controller": "force_tracking", "scene": scene, "seed": 42, "record": false}),
+        )
+        .await;
+    assert_eq!(status, 200, "{started}");
+    let trial = format!(
+        "/api/trials/{}",
+        started["trial"].as_str().expect("trial id")
+    );
+    let (status, record) = lab.get(&trial).await;
+    assert_eq!(status, 200, "{record}");
+    assert_eq!(record["seed"], 42);
+    assert_eq!(
+        record["scene"], scene,
+        "the record keeps the scene as given"
+    );
+    let (status, _) = lab.post("/api/grasp/abort", json!({})).await;
+    assert_eq!(status, 200);
+    wait_until_done(&lab, &trial, Duration::from_secs(30)).await;
+    lab.stop();
+}
