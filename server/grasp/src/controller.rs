@@ -209,7 +209,7 @@ impl GraspController {
             Phase::RotateAboutContact | Phase::RotateAboutAxis => self.rotate(&tick, command),
             Phase::Press => self.press(observation, &tick, command),
             Phase::Close => self.close(observation, &tick, command),
-            Phase::Pinch => self.pinch(observation, &tick, command),
+            Phase::Pinch => self.pinch(&tick, command),
             Phase::Squeeze => self.squeeze(observation, &tick, command),
             Phase::Lift => self.lift(observation, &tick, command),
             Phase::Hold => self.hold(&tick),
@@ -388,12 +388,7 @@ impl GraspController {
         }
     }
 
-    fn pinch(
-        &mut self,
-        observation: &GraspObservation<'_>,
-        tick: &Tick,
-        command: &mut GraspCommand,
-    ) {
+    fn pinch(&mut self, tick: &Tick, command: &mut GraspCommand) {
         if self.pinched(&tick.touching) {
             self.enter(Phase::Squeeze, tick.now);
         } else if tick.in_phase_s > self.settings.pinch_timeout_s {
@@ -405,7 +400,7 @@ impl GraspController {
             );
             return;
         }
-        self.close_pinch(observation, command, tick.dt_s, 0.0);
+        self.close_pinch(command, tick.dt_s, 0.0);
     }
 
     fn squeeze(
@@ -414,12 +409,7 @@ impl GraspController {
         tick: &Tick,
         command: &mut GraspCommand,
     ) {
-        self.close_pinch(
-            observation,
-            command,
-            tick.dt_s,
-            self.settings.squeeze_mm * 1e-3,
-        );
+        self.close_pinch(command, tick.dt_s, self.settings.squeeze_mm * 1e-3);
         if tick.in_phase_s >= self.settings.squeeze_s {
             self.lift_start_z_m = observation.world_from_wrist.translation.vector.z;
             self.enter(Phase::Lift, tick.now);
@@ -569,13 +559,7 @@ impl GraspController {
     /// Moves the thumb, index and middle domes towards the point half-way between the thumb
     /// and the two fingers, until their surfaces would overlap by `overlap_m` (what presses
     /// the fold); the ring finger holds. Speeds are bounded by `pinch_speed_m_s`.
-    fn close_pinch(
-        &mut self,
-        observation: &GraspObservation<'_>,
-        command: &mut GraspCommand,
-        dt: f64,
-        overlap_m: f64,
-    ) {
+    fn close_pinch(&mut self, command: &mut GraspCommand, dt: f64, overlap_m: f64) {
         self.kinematics.jacobians(&self.pose, &mut self.jacobians);
         let centres = self.pose.dome_centre_world_m;
         let thumb = centres[Finger::Thumb.index()];
@@ -601,8 +585,11 @@ impl GraspController {
             let columns: [Vector3<f64>; 4] =
                 std::array::from_fn(|k| jacobian.column(chain[k]).into_owned());
             let delta = damped_least_squares(&columns, &step, 0.01);
+            // On the last goal, not the measured angle: a position-controlled joint under
+            // load sits off its goal by the load over its stiffness, and a goal set from the
+            // measured angle would give that preload away (the domes lift off the sheet).
             for (k, &joint) in chain.iter().enumerate() {
-                goal[joint] = observation.q_rad[joint] + delta[k];
+                goal[joint] += delta[k];
             }
         }
         command.joint_goal_rad = clamp_to_limits(&goal);

@@ -1,10 +1,10 @@
 //! One trial on the simulated world without cameras (feature `sim`): the controller sees the
-//! world's true dome indentation and an oracle slip signal (the sheet moving under a touching
-//! dome). The experiment runner and the tests use it to run many trials fast; live trials go
+//! world's true dome indentation up to the perception layer's 2 mm and an oracle slip signal
+//! (the sheet moving under a touching dome). The experiment runner and the tests use it to run many trials fast; live trials go
 //! through the cameras, the tactile pipeline and the slip detector instead.
 
 use pptac_devices::{Finger, LabTime};
-use pptac_sim::WorldHandle;
+use pptac_sim::{PERCEPTION_LAYER_MM, WorldHandle};
 
 use crate::controller::GraspController;
 use crate::types::{GraspCommand, GraspEvent, GraspObservation, Verdict};
@@ -57,7 +57,11 @@ pub fn run_sim_trial(
         }
         let mut shared = lock();
         shared.world.advance_to(LabTime::from_secs_f64(time_s));
-        let depth = shared.world.contacts().map(|c| c.max_indentation_mm);
+        // The sensor reads no deeper than its perception layer.
+        let depth = shared
+            .world
+            .contacts()
+            .map(|c| c.max_indentation_mm.min(PERCEPTION_LAYER_MM));
         // Physics slip and injected slip (`SimFaults::slip_mm_s`) alike.
         let slip = Finger::ALL.map(|finger| shared.is_slipping(finger));
         let q_rad = shared.world.hand.position_rad;

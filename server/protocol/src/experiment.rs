@@ -134,6 +134,10 @@ pub struct ExperimentCell {
     pub mean_slips: f64,
     /// Trials the controller aborted (timeouts, lost contact).
     pub aborted: u32,
+    /// The controller does not apply to this terrain, so no trial ran: open loop off the
+    /// plane and the slope, where no model of the surface exists to plan on (the paper's N/A).
+    #[serde(default)]
+    pub not_applicable: bool,
     /// Position of the cell in the plan, so that rows keep the plan's order while cells
     /// finish in parallel (the server's bookkeeping; not on the wire).
     #[serde(skip)]
@@ -204,16 +208,22 @@ impl ExperimentRecord {
             "controller,material,terrain,layers,trials,successes,success_rate,mean_slips,aborted\n",
         );
         for cell in &self.cells {
+            let (successes, rate, slips) = if cell.not_applicable {
+                ("N/A".to_owned(), "N/A".to_owned(), "N/A".to_owned())
+            } else {
+                (
+                    cell.successes.to_string(),
+                    format!("{:.3}", cell.success_rate),
+                    format!("{:.2}", cell.mean_slips),
+                )
+            };
             out.push_str(&format!(
-                "{},{},{},{},{},{},{:.3},{:.2},{}\n",
+                "{},{},{},{},{},{successes},{rate},{slips},{}\n",
                 cell.controller,
                 cell.material,
                 cell.terrain,
                 cell.layers,
                 cell.trials,
-                cell.successes,
-                cell.success_rate,
-                cell.mean_slips,
                 cell.aborted
             ));
         }
@@ -224,6 +234,47 @@ impl ExperimentRecord {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_cell_that_does_not_apply_says_n_a_in_the_csv() {
+        let cell = |controller: &str, terrain: &str, not_applicable| ExperimentCell {
+            controller: controller.into(),
+            material: "paper".into(),
+            terrain: terrain.into(),
+            layers: 1,
+            trials: if not_applicable { 0 } else { 20 },
+            successes: if not_applicable { 0 } else { 15 },
+            success_rate: if not_applicable { 0.0 } else { 0.75 },
+            mean_slips: 0.0,
+            aborted: 0,
+            not_applicable,
+            plan_index: 0,
+        };
+        let record = ExperimentRecord {
+            id: "experiment-000001".into(),
+            status: ExperimentStatus::Done,
+            protocol: ExperimentProtocol::MaterialsTerrains,
+            total_trials: 20,
+            done_trials: 20,
+            cells: vec![
+                cell("open_loop", "plane", false),
+                cell("open_loop", "book", true),
+            ],
+            runner: String::new(),
+            paper_overall_success_rate: PAPER_OVERALL_SUCCESS_RATE,
+            elapsed_s: 1.0,
+            error: None,
+            seeds: SeedSet::Evaluation,
+            seed: 1,
+            randomised_scenes: true,
+            settings: serde_json::Value::Null,
+            trials: Vec::new(),
+        };
+        let csv = record.csv();
+        let lines: Vec<&str> = csv.lines().collect();
+        assert_eq!(lines[1], "open_loop,paper,plane,1,20,15,0.750,0.00,0");
+        assert_eq!(lines[2], "open_loop,paper,book,1,0,N/A,N/A,N/A,0");
+    }
 
     #[test]
     fn names_are_the_wire_names() {

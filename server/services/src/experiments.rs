@@ -101,6 +101,20 @@ struct PlannedCell {
     mode: GraspMode,
     /// The scene its trials draw theirs around.
     nominal: Scene,
+    /// Whether the controller applies to the scene's terrain (else no trial runs).
+    applicable: bool,
+}
+
+/// Whether `mode` applies to `terrain`: open loop replays a motion planned on a known
+/// surface, and the book's edge and the uneven surface have no model it could plan on
+/// (the paper reports open loop as N/A there).
+fn applies(mode: GraspMode, terrain: &TerrainSpec) -> bool {
+    mode != GraspMode::OpenLoop || matches!(terrain, TerrainSpec::Plane | TerrainSpec::Slope { .. })
+}
+
+/// Trials the cells of a plan run, `trials_per_cell` each where the controller applies.
+fn planned_trials(cells: &[PlannedCell], trials_per_cell: u32) -> u32 {
+    cells.iter().filter(|cell| cell.applicable).count() as u32 * trials_per_cell
 }
 
 /// Most cells (controllers x scenes) a plan may have.
@@ -157,6 +171,7 @@ impl PlannedCell {
             success_rate: per_trial(counts.successes),
             mean_slips: per_trial(counts.slips),
             aborted: counts.aborted,
+            not_applicable: !self.applicable,
             plan_index,
         }
     }
@@ -211,15 +226,16 @@ fn work_order(cells: &[PlannedCell]) -> Vec<usize> {
 /// work order, cut at the cells' ends (so a shard's trials balance the controllers as the
 /// work order does). The whole plan, `Shard::WHOLE`, is one slice per cell.
 fn shard_slices(cells: &[PlannedCell], trials_per_cell: u32, shard: Shard) -> Vec<Slice> {
-    let per_cell = u64::from(trials_per_cell);
-    let block = shard.range(cells.len() as u64 * per_cell);
+    let block = shard.range(u64::from(planned_trials(cells, trials_per_cell)));
+    let mut first = 0;
     work_order(cells)
         .into_iter()
-        .enumerate()
-        .filter_map(|(position, cell)| {
-            let first = position as u64 * per_cell;
+        .filter(|&cell| cells[cell].applicable)
+        .filter_map(|cell| {
+            let per_cell = u64::from(trials_per_cell);
             let start = block.start.max(first) - first;
             let end = block.end.min(first + per_cell).saturating_sub(first);
+            first += per_cell;
             // Both lie within 0..=trials_per_cell, a u32.
             (start < end).then_some(Slice {
                 cell,
@@ -317,6 +333,7 @@ fn plan(request: &ExperimentRequest) -> ServiceResult<(ExperimentProtocol, Vec<P
                     sheet: sheet.clone(),
                     ..Scene::default()
                 },
+                applicable: applies(mode, terrain),
             });
         }
     }
@@ -367,7 +384,14 @@ impl Experiments {
             protocol,
             total_trials: plan.total_trials(),
             done_trials: 0,
-            cells: Vec::new(),
+            // The cells no trial runs in, from the start.
+            cells: plan
+                .cells
+                .iter()
+                .enumerate()
+                .filter(|(_, cell)| !cell.applicable)
+                .map(|(index, cell)| cell.row(index, &TrialCounts::default()))
+                .collect(),
             runner: RUNNER.into(),
             paper_overall_success_rate: PAPER_OVERALL_SUCCESS_RATE,
             elapsed_s: 0.0,
@@ -482,7 +506,7 @@ const SCENE_STREAM: u64 = 0x0073_6365_6e65; // "scene"
 impl Plan {
     /// Trials of the whole plan.
     fn total_trials(&self) -> u32 {
-        self.cells.len() as u32 * self.trials
+        planned_trials(&self.cells, self.trials)
     }
 
     /// The seed and scene of trial `trial` of `cell`: from the seed set, the experiment's
@@ -761,10 +785,7 @@ mod tests {
         let request = ExperimentRequest {
             controllers: Some(vec![GraspMode::ForceTracking, GraspMode::OpenLoop]),
             materials: Some(vec![Material::Cloth]),
-            terrains: Some(vec![TerrainSpec::Book {
-                edge_x_m: 0.0,
-                yaw_deg: 0.0,
-            }]),
+            terrains: Some(vec![TerrainSpec::Slope { angle_deg: 10.0 }]),
             trials_per_cell: Some(2),
             ..ExperimentRequest::default()
         };
@@ -811,6 +832,43 @@ mod tests {
     fn plan_of(request: &ExperimentRequest) -> Plan {
         let models = crate::load_trial_models().unwrap();
         prepare(request, &models).unwrap().1
+    }
+
+    #[test]
+    fn open_loop_is_not_applicable_off_the_plane_and_the_slope() {
+        let request = ExperimentRequest {
+            controllers: Some(vec![GraspMode::ForceTracking, GraspMode::OpenLoop]),
+            materials: Some(vec![Material::Paper]),
+            ..ExperimentRequest::default()
+        };
+        let (_, cells, trials) = plan(&request).unwrap();
+        let applicable: Vec<(&str, bool)> = cells
+            .iter()
+            .map(|cell| (cell.mode.name(), cell.applicable))
+            .collect();
+        assert_eq!(
+            applicable,
+            [
+                ("force_tracking", true),
+                ("force_tracking", true),
+                ("force_tracking", true),
+                ("force_tracking", true),
+                ("open_loop", true),
+                ("open_loop", true),
+                ("open_loop", false),
+                ("open_loop", false),
+            ]
+        );
+        assert_eq!(planned_trials(&cells, trials), 6 * 20);
+        // No shard gets a trial of a cell that does not apply, and together they hold all.
+        let slices: Vec<Slice> = Shard::all(3)
+            .flat_map(|shard| shard_slices(&cells, trials, shard))
+            .collect();
+        assert!(slices.iter().all(|slice| cells[slice.cell].applicable));
+        let total: usize = slices.iter().map(|slice| slice.trials.len()).sum();
+        assert_eq!(total, 120);
+        let row = cells[6].row(6, &TrialCounts::default());
+        assert!(row.not_applicable && row.trials == 0);
     }
 
     #[test]

@@ -10,13 +10,16 @@ use rand_chacha::ChaCha8Rng;
 use crate::hand_model::FingertipKinematics;
 use crate::material::SheetSpec;
 use crate::scene::{HandStart, Scene};
-use crate::sheet::{SheetState, SheetStep};
+use crate::sheet::{DOME_STIFFNESS_N_PER_MM, SheetState, SheetStep};
 use crate::terrain::{Terrain, TerrainSpec};
 
 /// Physics step of the sim, nanoseconds (2 ms: well above the motors' and arm's bandwidth).
 pub const PHYSICS_STEP_NS: u64 = 2_000_000;
 /// Deepest indentation the elastomer takes before the fingertip is blocked, millimetres.
 pub const MAX_INDENTATION_MM: f64 = 4.0;
+/// Thickness of the R-Tac elastomer's perception layer, millimetres: the deepest indentation
+/// the sensor can read (the PP-Tac paper's sensor); deeper contact reads as this.
+pub const PERCEPTION_LAYER_MM: f64 = 2.0;
 /// Longest stretch of time one call integrates; a longer gap is skipped, not replayed.
 const MAX_CATCH_UP_NS: u64 = 500_000_000;
 
@@ -34,6 +37,14 @@ pub struct MotorModel {
     pub current_per_error_ma_rad: f64,
     /// Standard deviation of the present-current reading, mA.
     pub current_noise_ma: f64,
+    /// Output torque per ampere, N m/A (the XC330-M288-T's stall figures at 5 V: 0.93 N m at
+    /// 1.80 A).
+    #[serde(default = "default_torque_per_current")]
+    pub torque_per_current_nm_a: f64,
+}
+
+fn default_torque_per_current() -> f64 {
+    0.93 / 1.80
 }
 
 impl Default for MotorModel {
@@ -44,9 +55,59 @@ impl Default for MotorModel {
             current_limit_ma: 800.0,
             current_per_error_ma_rad: 1500.0,
             current_noise_ma: 3.0,
+            torque_per_current_nm_a: default_torque_per_current(),
         }
     }
 }
+
+/// Where the hand's links are against what its encoders read: the errors a real hand has
+/// and its controllers, which use the nominal URDF on the encoder readings, do not know.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct ActuationErrors {
+    /// Each joint's true angle minus what its encoder reads (assembly and zeroing), rad.
+    pub joint_offset_rad: JointVector,
+    /// Play between each motor's horn and its link, rad: the link sits anywhere within
+    /// +-half of it about the horn.
+    pub backlash_rad: f64,
+}
+
+/// How large the drawn actuation errors are (docs/simulation.md, "Motors", for why).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ActuationSpread {
+    /// Each joint's offset, uniform within +-this, rad.
+    pub joint_offset_rad: f64,
+    /// The play of every joint, rad.
+    pub backlash_rad: f64,
+}
+
+impl Default for ActuationSpread {
+    fn default() -> Self {
+        Self {
+            joint_offset_rad: 0.03,
+            backlash_rad: 0.01,
+        }
+    }
+}
+
+impl ActuationSpread {
+    /// One hand's errors, drawn from `rng`.
+    pub fn draw(&self, rng: &mut impl Rng) -> ActuationErrors {
+        let spread = self.joint_offset_rad;
+        ActuationErrors {
+            joint_offset_rad: std::array::from_fn(|_| {
+                if spread > 0.0 {
+                    rng.random_range(-spread..=spread)
+                } else {
+                    0.0
+                }
+            }),
+            backlash_rad: self.backlash_rad,
+        }
+    }
+}
+
+/// Load torque below which a joint's link is not held against one side of its play, N m.
+const PLAY_LOAD_NM: f64 = 1e-3;
 
 /// Arm model: how fast the simulated FR3 follows wrist-pose commands.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -148,7 +209,7 @@ pub struct DomeSamples {
 /// The state of the simulated hand's motors.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SimHandState {
-    /// Joint positions, rad.
+    /// Joint positions as the encoders read them (the motors' output shafts), rad.
     pub position_rad: JointVector,
     /// Joint velocities, rad/s.
     pub velocity_rad_s: JointVector,
@@ -182,6 +243,9 @@ pub struct DomeContact {
     pub world_from_sensor: Isometry3<f64>,
     /// Deepest indentation of the dome surface, mm (0 without contact).
     pub max_indentation_mm: f64,
+    /// Direction of the contact's push on the dome, world, unit: up from the terrain, or away
+    /// from the opposite dome where the pinched fold presses deepest.
+    pub force_direction_world: Vector3<f64>,
 }
 
 /// Everything the sim knows, advanced in fixed physics steps.
@@ -194,6 +258,11 @@ pub struct SimWorld {
     arm_model: ArmModel,
     kinematics: Arc<dyn FingertipKinematics>,
     dome: DomeSamples,
+    actuation: ActuationErrors,
+    /// Where each link sits within its play about the horn, rad.
+    play_rad: JointVector,
+    /// Torque on each joint from the contacts at the last step, N m.
+    load_torque_nm: JointVector,
     /// Hand motors.
     pub hand: SimHandState,
     /// Arm.
@@ -246,6 +315,9 @@ impl SimWorld {
     ) -> Self {
         let home = home_wrist_pose(kinematics.as_ref(), &dome);
         let position_rad = clamp_to_limits(&[0.0; JOINT_COUNT]);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        // The lab's one hand: its errors hold for the whole session.
+        let actuation = ActuationSpread::default().draw(&mut rng);
         let mut world = Self {
             time: LabTime(0),
             terrain: Terrain::new(terrain),
@@ -255,6 +327,9 @@ impl SimWorld {
             arm_model: ArmModel::default(),
             kinematics,
             dome,
+            actuation,
+            play_rad: [0.0; JOINT_COUNT],
+            load_torque_nm: [0.0; JOINT_COUNT],
             hand: SimHandState {
                 position_rad,
                 velocity_rad_s: [0.0; JOINT_COUNT],
@@ -272,10 +347,11 @@ impl SimWorld {
             contacts: [DomeContact {
                 world_from_sensor: Isometry3::identity(),
                 max_indentation_mm: 0.0,
+                force_direction_world: Vector3::z(),
             }; 4],
             indenters: [None, None, None, None],
             sheet_state: SheetState::new(&sheet),
-            rng: ChaCha8Rng::seed_from_u64(seed),
+            rng,
         };
         world.contacts =
             world.compute_contacts(&world.hand.position_rad, &world.arm.world_from_wrist);
@@ -326,11 +402,38 @@ impl SimWorld {
     /// alone, not on the trials before, so any trial of a series can run first, or alone on
     /// another machine. Only for a private world its owner steps (the experiments' fast sim): a
     /// world that devices read on a running lab clock keeps its time.
+    ///
+    /// The hand's actuation errors are drawn again from `seed` too: each trial of an
+    /// experiment stands for another assembly and zeroing of the hand.
     pub fn restart_for_trial(&mut self, seed: u64) {
         self.time = LabTime(0);
         self.rng = ChaCha8Rng::seed_from_u64(seed);
+        self.actuation = ActuationSpread::default().draw(&mut self.rng);
         self.hand.current_ma = [0.0; JOINT_COUNT];
         self.reset_for_trial();
+    }
+
+    /// The hand's actuation errors.
+    pub fn actuation(&self) -> &ActuationErrors {
+        &self.actuation
+    }
+
+    /// Replaces the hand's actuation errors (a test's or a lab file's); the links move at once.
+    pub fn set_actuation(&mut self, actuation: ActuationErrors) {
+        self.actuation = actuation;
+        self.contacts = self.compute_contacts(&self.hand.position_rad, &self.arm.world_from_wrist);
+    }
+
+    /// Torque on each joint from the contacts at the last physics step, N m.
+    pub fn load_torque_nm(&self) -> &JointVector {
+        &self.load_torque_nm
+    }
+
+    /// The links' true angles for encoder readings `encoder_rad`, rad.
+    fn link_rad(&self, encoder_rad: &JointVector) -> JointVector {
+        std::array::from_fn(|joint| {
+            encoder_rad[joint] + self.actuation.joint_offset_rad[joint] + self.play_rad[joint]
+        })
     }
 
     /// Puts the hand back in its ready pose at rest at the scene's hand start, its lowest dome
@@ -356,6 +459,8 @@ impl SimWorld {
         self.hand.position_rad = READY_POSE_RAD;
         self.hand.goal_rad = READY_POSE_RAD;
         self.hand.velocity_rad_s = [0.0; JOINT_COUNT];
+        self.play_rad = [0.0; JOINT_COUNT];
+        self.load_torque_nm = [0.0; JOINT_COUNT];
         self.arm.world_from_wrist = home;
         self.arm.commanded_world_from_wrist = home;
         self.sheet_state = SheetState::new(&self.sheet);
@@ -473,10 +578,33 @@ impl SimWorld {
         let previous_wrist = self.arm.world_from_wrist;
         let mut q = previous_q;
         if self.hand.torque_enabled {
+            let motor = &self.motor;
+            // The position loop drives with a current proportional to the error up to its
+            // limit; the contacts' torque on the joint, in the same units, pushes back. At rest
+            // the current balances the load: a loaded joint sits off its goal (deflection) and
+            // one loaded beyond the current limit's torque is pushed back (it stalls).
+            let max_error_rad = motor.current_limit_ma / motor.current_per_error_ma_rad;
+            let stiffness_nm_rad =
+                motor.torque_per_current_nm_a * motor.current_per_error_ma_rad * 1e-3;
             for (joint, value) in q.iter_mut().enumerate() {
-                let speed = ((self.hand.goal_rad[joint] - *value) / self.motor.time_constant_s)
-                    .clamp(-self.motor.max_speed_rad_s, self.motor.max_speed_rad_s);
+                let drive =
+                    (self.hand.goal_rad[joint] - *value).clamp(-max_error_rad, max_error_rad);
+                let load = self.load_torque_nm[joint] / stiffness_nm_rad;
+                let speed = ((drive + load) / motor.time_constant_s)
+                    .clamp(-motor.max_speed_rad_s, motor.max_speed_rad_s);
                 *value += speed * dt_s;
+            }
+        }
+        let half_play = 0.5 * self.actuation.backlash_rad;
+        for joint in 0..JOINT_COUNT {
+            let load = self.load_torque_nm[joint];
+            let moved = q[joint] - previous_q[joint];
+            // A loaded link rests against the side of its play the load pushes it to; an
+            // unloaded one trails the horn that drags it.
+            if load.abs() > PLAY_LOAD_NM {
+                self.play_rad[joint] = half_play * load.signum();
+            } else if moved != 0.0 {
+                self.play_rad[joint] = -half_play * moved.signum();
             }
         }
         let wrist = if self.arm.stopped {
@@ -540,6 +668,20 @@ impl SimWorld {
                 dt_s,
             },
         );
+        let forces_world_n = contacts.map(|contact| {
+            contact.force_direction_world * (DOME_STIFFNESS_N_PER_MM * contact.max_indentation_mm)
+        });
+        let centre_sensor_m = Point3::from(self.dome.centre_sensor_mm.coords * 1e-3);
+        self.load_torque_nm = if indentation.iter().any(|&depth| depth > 0.0) {
+            self.kinematics.joint_torques_nm(
+                &final_wrist,
+                &self.link_rad(&q),
+                &centre_sensor_m,
+                &forces_world_n,
+            )
+        } else {
+            [0.0; JOINT_COUNT]
+        };
         self.hand.position_rad = q;
         self.arm.world_from_wrist = final_wrist;
         self.contacts = contacts;
@@ -565,12 +707,16 @@ impl SimWorld {
         Isometry3::from_parts(Translation3::from(translation), rotation)
     }
 
+    /// The domes' contacts with the hand's encoders at `encoder_rad` (its links where the
+    /// actuation errors put them) and the wrist at `world_from_wrist`.
     fn compute_contacts(
         &self,
-        q: &JointVector,
+        encoder_rad: &JointVector,
         world_from_wrist: &Isometry3<f64>,
     ) -> [DomeContact; 4] {
-        let poses = self.kinematics.world_from_sensors(world_from_wrist, q);
+        let poses = self
+            .kinematics
+            .world_from_sensors(world_from_wrist, &self.link_rad(encoder_rad));
         let centre = Point3::from(self.dome.centre_sensor_mm.coords * 1e-3);
         let centres = poses.map(|world_from_sensor| world_from_sensor * centre);
         let mut sensor = 0;
@@ -603,9 +749,17 @@ impl SimWorld {
             } else {
                 0.0
             };
+            let force_direction_world = if fold_mm > terrain_mm {
+                self.sheet_state
+                    .fold_plane(finger, &centres, &self.sheet)
+                    .map_or(Vector3::z(), |(normal, _)| -normal)
+            } else {
+                Vector3::z()
+            };
             DomeContact {
                 world_from_sensor,
                 max_indentation_mm: terrain_mm.max(fold_mm),
+                force_direction_world,
             }
         })
     }

@@ -6,7 +6,8 @@ use std::sync::Arc;
 use nalgebra::Vector3;
 use pptac_devices::LabClock;
 use pptac_sim::{
-    HandStart, Material, Scene, SheetSpec, SimLab, SimLabConfig, TerrainSpec, UrdfHand,
+    ActuationErrors, HandStart, Material, Scene, SheetSpec, SimLab, SimLabConfig, TerrainSpec,
+    UrdfHand,
 };
 
 fn lab() -> SimLab {
@@ -45,6 +46,8 @@ fn the_hand_starts_where_the_scene_says() {
             ..Scene::default()
         });
         world.restart_for_trial(1);
+        // Without the drawn hand's errors, so that the links are where the encoders say.
+        world.world.set_actuation(ActuationErrors::default());
     };
     restart(HandStart::default());
     let (home, home_heading) = sensors_centre_and_heading(&lab);

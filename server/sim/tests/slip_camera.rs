@@ -64,6 +64,12 @@ fn the_relief_moves_only_when_the_sheet_slips() {
         Arc::new(PlaceholderHand::default()),
     );
     let sensor = press_a_fingertip(&lab);
+    // Let the pressed finger come to rest: its joints give way under the load over ~0.2 s.
+    let mut arm = lab.arm();
+    for _ in 0..100 {
+        lab.clock().advance(4_000_000);
+        arm.read_state().unwrap();
+    }
     let mut camera = lab.camera(sensor);
     let reference = lab.optics(sensor).reference().to_vec();
     let mut grab = |count: usize| {

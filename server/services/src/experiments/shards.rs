@@ -11,7 +11,9 @@ use pptac_protocol::{
 };
 use serde::{Deserialize, Serialize};
 
-use super::{ExperimentRequest, RUNNER, TrialCounts, plan, prepare, run_slices, shard_slices};
+use super::{
+    ExperimentRequest, RUNNER, TrialCounts, plan, planned_trials, prepare, run_slices, shard_slices,
+};
 use crate::error::{ServiceError, ServiceResult};
 use crate::trials::TrialModels;
 
@@ -145,7 +147,7 @@ pub fn merge_shards(shards: &[ShardRecord]) -> ServiceResult<ExperimentRecord> {
             )));
         }
     }
-    let total_trials = cells.len() as u32 * trials;
+    let total_trials = planned_trials(&cells, trials);
     let mut merged = ExperimentRecord {
         id: String::new(),
         status: ExperimentStatus::Done,

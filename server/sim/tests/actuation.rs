@@ -1,0 +1,155 @@
+//! The hand's actuation errors reach its links: an encoder offset moves the fingertip as the
+//! kinematics says, a finger pressed into the table sits off its goal by its load over the
+//! position loop's stiffness with the current that balances the load, and the joint torques
+//! match the kinematics' finite differences.
+
+use std::sync::Arc;
+
+use nalgebra::{Isometry3, Point3, Vector3};
+use pptac_devices::{Finger, JOINT_COUNT, JOINTS, JointVector, LabClock, LabTime};
+use pptac_sim::{
+    ActuationErrors, FingertipKinematics, MAX_INDENTATION_MM, READY_POSE_RAD, SimLab, SimLabConfig,
+    UrdfHand,
+};
+
+fn lab() -> SimLab {
+    let hand = Arc::new(UrdfHand::pptac().expect("the embedded URDF loads"));
+    SimLab::new(
+        &SimLabConfig::default(),
+        Arc::new(LabClock::stepped()),
+        hand,
+    )
+}
+
+/// The index finger's joints.
+fn index_joints() -> Vec<usize> {
+    (0..JOINT_COUNT)
+        .filter(|&j| JOINTS[j].finger == Finger::Index)
+        .collect()
+}
+
+#[test]
+fn an_encoder_offset_moves_the_fingertip_as_the_kinematics_says() {
+    let lab = lab();
+    let mut shared = lab.world().lock();
+    let world = &mut shared.world;
+    world.set_actuation(ActuationErrors::default());
+    world.reset_for_trial();
+    let wrist = world.arm.world_from_wrist;
+    let index = Finger::Index.index();
+    let nominal = world.contacts()[index].world_from_sensor.translation.vector;
+    let mcp = index_joints()[1];
+    let mut offset = [0.0; JOINT_COUNT];
+    offset[mcp] = 0.05;
+    world.set_actuation(ActuationErrors {
+        joint_offset_rad: offset,
+        backlash_rad: 0.0,
+    });
+    let moved = world.contacts()[index].world_from_sensor.translation.vector;
+    let hand = UrdfHand::pptac().unwrap();
+    let mut q = READY_POSE_RAD;
+    q[mcp] += 0.05;
+    let expected = hand.world_from_sensors(&wrist, &q)[index]
+        .translation
+        .vector;
+    assert!((moved - expected).norm() < 1e-12);
+    // The encoders still read the nominal pose: a controller on the nominal URDF is off by
+    // this much at the fingertip.
+    assert_eq!(world.hand.position_rad, READY_POSE_RAD);
+    let off_mm = (moved - nominal).norm() * 1e3;
+    assert!(
+        off_mm > 2.0,
+        "0.05 rad at the MCP moves the sensor {off_mm:.2} mm"
+    );
+}
+
+#[test]
+fn a_finger_pressed_into_the_table_sits_off_its_goal_with_the_current_that_holds_the_load() {
+    let lab = lab();
+    let mut shared = lab.world().lock();
+    let world = &mut shared.world;
+    world.set_actuation(ActuationErrors::default());
+    world.reset_for_trial();
+    // Lower the hand until the domes press the table (the home pose's lowest dome is 3 cm up).
+    let mut pressed = world.arm.world_from_wrist;
+    pressed.translation.vector.z -= 0.034;
+    world.arm.commanded_world_from_wrist = pressed;
+    let goal = world.hand.goal_rad;
+    world.advance_to(LabTime::from_secs_f64(1.5));
+    let depths = world.contacts().map(|contact| contact.max_indentation_mm);
+    let index = Finger::Index.index();
+    assert!(
+        depths[index] > 0.5 && depths[index] < MAX_INDENTATION_MM,
+        "index dome pressed {:.2} mm ({depths:?})",
+        depths[index]
+    );
+    let load = *world.load_torque_nm();
+    let stiffness_nm_rad = 0.93 / 1.80 * 1.5;
+    for joint in index_joints() {
+        let deflection = goal[joint] - world.hand.position_rad[joint];
+        let expected = -load[joint] / stiffness_nm_rad;
+        assert!(
+            (deflection - expected).abs() < 0.2 * expected.abs().max(1e-3),
+            "{}: sits {deflection:.4} rad off its goal, load {:.4} N m wants {expected:.4}",
+            JOINTS[joint].name,
+            load[joint]
+        );
+        // Present current balances the load (within the reading's noise).
+        let holding_ma = -load[joint] / (0.93 / 1.80) * 1e3;
+        assert!(
+            (world.hand.current_ma[joint] - holding_ma).abs() < 20.0 + 0.2 * holding_ma.abs(),
+            "{}: {} mA, the load wants {holding_ma:.0} mA",
+            JOINTS[joint].name,
+            world.hand.current_ma[joint]
+        );
+    }
+    let mcp = index_joints()[1];
+    assert!(
+        goal[mcp] - world.hand.position_rad[mcp] > 0.01,
+        "the loaded MCP gives way: {:.4} rad",
+        goal[mcp] - world.hand.position_rad[mcp]
+    );
+}
+
+/// The URDF hand's poses with the trait's default, finite-difference joint torques.
+struct FiniteDifferences(UrdfHand);
+
+impl FingertipKinematics for FiniteDifferences {
+    fn world_from_sensors(
+        &self,
+        world_from_wrist: &Isometry3<f64>,
+        position_rad: &JointVector,
+    ) -> [Isometry3<f64>; 4] {
+        self.0.world_from_sensors(world_from_wrist, position_rad)
+    }
+}
+
+#[test]
+fn joint_torques_match_finite_differences() {
+    let hand = UrdfHand::pptac().unwrap();
+    let wrist = Isometry3::translation(0.1, -0.05, 0.2);
+    let point = Point3::new(0.0, 0.0, 0.006);
+    let forces = [
+        Vector3::new(0.0, 0.0, 1.5),
+        Vector3::new(0.3, 0.0, 2.0),
+        Vector3::zeros(),
+        Vector3::new(0.0, -0.2, 0.7),
+    ];
+    let analytic = hand.joint_torques_nm(&wrist, &READY_POSE_RAD, &point, &forces);
+    let numeric = FiniteDifferences(UrdfHand::pptac().unwrap()).joint_torques_nm(
+        &wrist,
+        &READY_POSE_RAD,
+        &point,
+        &forces,
+    );
+    for joint in 0..JOINT_COUNT {
+        assert!(
+            (analytic[joint] - numeric[joint]).abs() < 1e-6,
+            "{}: {} against {}",
+            JOINTS[joint].name,
+            analytic[joint],
+            numeric[joint]
+        );
+    }
+    assert!(analytic.iter().any(|torque| torque.abs() > 0.01));
+}
