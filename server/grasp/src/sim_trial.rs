@@ -58,10 +58,15 @@ pub fn run_sim_trial(
         let mut shared = lock();
         shared.world.advance_to(LabTime::from_secs_f64(time_s));
         // The sensor reads no deeper than its perception layer.
+        let readable_mm = if shared.world.errors().perception_limit {
+            PERCEPTION_LAYER_MM
+        } else {
+            f64::INFINITY
+        };
         let depth = shared
             .world
             .contacts()
-            .map(|c| c.max_indentation_mm.min(PERCEPTION_LAYER_MM));
+            .map(|c| c.max_indentation_mm.min(readable_mm));
         // Physics slip and injected slip (`SimFaults::slip_mm_s`) alike.
         let slip = Finger::ALL.map(|finger| shared.is_slipping(finger));
         let q_rad = shared.world.hand.position_rad;

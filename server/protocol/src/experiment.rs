@@ -182,6 +182,11 @@ pub struct ExperimentRecord {
     #[serde(default)]
     #[cfg_attr(feature = "openapi", schema(value_type = Object))]
     pub settings: serde_json::Value,
+    /// Which of a real lab's errors the sim modelled (`actuation`, `compliance`,
+    /// `perception_limit`).
+    #[serde(default)]
+    #[cfg_attr(feature = "openapi", schema(value_type = Object))]
+    pub sim_errors: serde_json::Value,
     /// Every finished trial, by cell and index.
     #[serde(default)]
     pub trials: Vec<ExperimentTrial>,
@@ -268,6 +273,7 @@ mod tests {
             seed: 1,
             randomised_scenes: true,
             settings: serde_json::Value::Null,
+            sim_errors: serde_json::Value::Null,
             trials: Vec::new(),
         };
         let csv = record.csv();

@@ -22,7 +22,8 @@ use pptac_protocol::{
     PAPER_OVERALL_SUCCESS_RATE, SeedSet, Shard,
 };
 use pptac_sim::{
-    Material, Scene, SceneSpread, SheetSpec, SimLab, SimLabConfig, TerrainSpec, UrdfHand, mix_seed,
+    Material, Scene, SceneSpread, SheetSpec, SimErrors, SimLab, SimLabConfig, TerrainSpec,
+    UrdfHand, mix_seed,
 };
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
@@ -76,6 +77,12 @@ pub struct ExperimentRequest {
     /// cell's nominal scene in every trial).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub randomise_scenes: Option<bool>,
+    /// Which of a real lab's errors the sim models (default: all): `actuation` (encoder
+    /// offsets, horn play), `compliance` (joints give way under load), `perception_limit` (the
+    /// sensor reads no deeper than 2 mm). Switch one off to measure what it costs.
+    #[schema(value_type = Option<Object>)]
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sim_errors: Option<SimErrors>,
     /// Every other trial parameter, as for `POST /api/grasp` (docs/grasp.md); unnamed fields
     /// keep their defaults.
     #[schema(value_type = Option<Object>)]
@@ -401,6 +408,8 @@ impl Experiments {
             randomised_scenes: plan.spread.is_some(),
             settings: serde_json::to_value(&plan.settings)
                 .map_err(|error| ServiceError::Internal(format!("settings: {error}")))?,
+            sim_errors: serde_json::to_value(plan.errors)
+                .map_err(|error| ServiceError::Internal(format!("sim_errors: {error}")))?,
             trials: Vec::new(),
         };
         self.save(&record)?;
@@ -497,6 +506,7 @@ struct Plan {
     seed: u64,
     seeds: SeedSet,
     spread: Option<SceneSpread>,
+    errors: SimErrors,
 }
 
 /// Mixed into a trial's seed for its scene's draw, so that the scene's and the noise's
@@ -555,6 +565,7 @@ fn prepare(
             .randomise_scenes
             .unwrap_or(true)
             .then(SceneSpread::default),
+        errors: request.sim_errors.unwrap_or_default(),
     };
     Ok((protocol, plan))
 }
@@ -615,7 +626,7 @@ fn run_slice(
     report: &mut dyn FnMut(&TrialCounts, &ExperimentTrial),
 ) -> ServiceResult<()> {
     let cell = &plan.cells[slice.cell];
-    let lab = private_lab(&cell.nominal, hand);
+    let lab = private_lab(&cell.nominal, hand, plan.errors);
     let mut counts = TrialCounts::default();
     for trial in slice.trials.clone() {
         let (seed, scene) = plan.trial(cell, trial);
@@ -638,14 +649,17 @@ fn run_slice(
     Ok(())
 }
 
-/// A simulated lab of its own on a stepped clock, for trials its owner steps.
-fn private_lab(scene: &Scene, hand: &Arc<UrdfHand>) -> SimLab {
+/// A simulated lab of its own on a stepped clock, for trials its owner steps, modelling
+/// `errors`.
+fn private_lab(scene: &Scene, hand: &Arc<UrdfHand>, errors: SimErrors) -> SimLab {
     let config = SimLabConfig {
         terrain: scene.terrain.clone(),
         sheet: scene.sheet.clone(),
         ..SimLabConfig::default()
     };
-    SimLab::new(&config, Arc::new(LabClock::stepped()), hand.clone())
+    let lab = SimLab::new(&config, Arc::new(LabClock::stepped()), hand.clone());
+    lab.world().lock().world.set_errors(errors);
+    lab
 }
 
 /// Runs one trial of `mode` on `lab`'s world restarted on `scene` with `seed`; answers what
@@ -713,6 +727,13 @@ pub fn replay_trial(
     let scene: Scene =
         serde_json::from_value(kept.scene.clone()).map_err(|error| unreadable("scene", error))?;
     scene.validate().map_err(ServiceError::BadRequest)?;
+    // Records from before the errors were switchable ran with all of them.
+    let errors: SimErrors = if record.sim_errors.is_null() {
+        SimErrors::default()
+    } else {
+        serde_json::from_value(record.sim_errors.clone())
+            .map_err(|error| unreadable("sim_errors", error))?
+    };
     if let Some(reason) = models.policies.unavailable_reason(mode) {
         return Err(ServiceError::Unavailable(reason));
     }
@@ -720,7 +741,7 @@ pub fn replay_trial(
         UrdfHand::pptac()
             .map_err(|error| ServiceError::Internal(format!("hand kinematics: {error}")))?,
     );
-    let lab = private_lab(&scene, &hand);
+    let lab = private_lab(&scene, &hand, errors);
     let result = run_trial(&lab, mode, &settings, models, (&scene, kept.seed))?;
     Ok(ExperimentTrial {
         cell: kept.cell,

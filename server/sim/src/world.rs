@@ -106,6 +106,37 @@ impl ActuationSpread {
     }
 }
 
+/// Which of a real lab's errors the sim models (all, by default): switching one off measures
+/// what it costs a controller.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct SimErrors {
+    /// Encoder offsets and horn play ([`ActuationSpread`]).
+    #[serde(default = "yes")]
+    pub actuation: bool,
+    /// Joints give way under the contacts' torque and stall at the current limit.
+    #[serde(default = "yes")]
+    pub compliance: bool,
+    /// The sensor reads no deeper than its perception layer ([`PERCEPTION_LAYER_MM`]).
+    #[serde(default = "yes")]
+    pub perception_limit: bool,
+}
+
+fn yes() -> bool {
+    true
+}
+
+impl Default for SimErrors {
+    fn default() -> Self {
+        Self {
+            actuation: true,
+            compliance: true,
+            perception_limit: true,
+        }
+    }
+}
+
 /// Load torque below which a joint's link is not held against one side of its play, N m.
 const PLAY_LOAD_NM: f64 = 1e-3;
 
@@ -258,6 +289,7 @@ pub struct SimWorld {
     arm_model: ArmModel,
     kinematics: Arc<dyn FingertipKinematics>,
     dome: DomeSamples,
+    errors: SimErrors,
     actuation: ActuationErrors,
     /// Where each link sits within its play about the horn, rad.
     play_rad: JointVector,
@@ -327,6 +359,7 @@ impl SimWorld {
             arm_model: ArmModel::default(),
             kinematics,
             dome,
+            errors: SimErrors::default(),
             actuation,
             play_rad: [0.0; JOINT_COUNT],
             load_torque_nm: [0.0; JOINT_COUNT],
@@ -408,9 +441,28 @@ impl SimWorld {
     pub fn restart_for_trial(&mut self, seed: u64) {
         self.time = LabTime(0);
         self.rng = ChaCha8Rng::seed_from_u64(seed);
-        self.actuation = ActuationSpread::default().draw(&mut self.rng);
+        let drawn = ActuationSpread::default().draw(&mut self.rng);
+        self.actuation = if self.errors.actuation {
+            drawn
+        } else {
+            ActuationErrors::default()
+        };
         self.hand.current_ma = [0.0; JOINT_COUNT];
         self.reset_for_trial();
+    }
+
+    /// Which errors the world models.
+    pub fn errors(&self) -> SimErrors {
+        self.errors
+    }
+
+    /// Chooses which errors the world models; without actuation errors the hand's links are
+    /// where its encoders say from now on.
+    pub fn set_errors(&mut self, errors: SimErrors) {
+        self.errors = errors;
+        if !errors.actuation {
+            self.set_actuation(ActuationErrors::default());
+        }
     }
 
     /// The hand's actuation errors.
@@ -672,7 +724,7 @@ impl SimWorld {
             contact.force_direction_world * (DOME_STIFFNESS_N_PER_MM * contact.max_indentation_mm)
         });
         let centre_sensor_m = Point3::from(self.dome.centre_sensor_mm.coords * 1e-3);
-        self.load_torque_nm = if indentation.iter().any(|&depth| depth > 0.0) {
+        self.load_torque_nm = if self.errors.compliance && indentation.iter().any(|&d| d > 0.0) {
             self.kinematics.joint_torques_nm(
                 &final_wrist,
                 &self.link_rad(&q),

@@ -3,22 +3,26 @@
 //! position loop's stiffness with the current that balances the load, and the joint torques
 //! match the kinematics' finite differences.
 
-use std::sync::Arc;
+mod support;
 
 use nalgebra::{Isometry3, Point3, Vector3};
-use pptac_devices::{Finger, JOINT_COUNT, JOINTS, JointVector, LabClock, LabTime};
+use pptac_devices::{Finger, JOINT_COUNT, JOINTS, JointVector, LabTime};
 use pptac_sim::{
-    ActuationErrors, FingertipKinematics, MAX_INDENTATION_MM, READY_POSE_RAD, SimLab, SimLabConfig,
+    ActuationErrors, FingertipKinematics, MAX_INDENTATION_MM, READY_POSE_RAD, SimErrors, SimWorld,
     UrdfHand,
 };
+use support::lab::urdf_lab;
 
-fn lab() -> SimLab {
-    let hand = Arc::new(UrdfHand::pptac().expect("the embedded URDF loads"));
-    SimLab::new(
-        &SimLabConfig::default(),
-        Arc::new(LabClock::stepped()),
-        hand,
-    )
+/// Lowers the hand from its start until its domes press the table (the home pose's lowest
+/// dome is 3 cm up) and lets it settle for 1.5 s; answers the joint goals it held.
+fn press_the_table(world: &mut SimWorld) -> JointVector {
+    world.reset_for_trial();
+    let mut pressed = world.arm.world_from_wrist;
+    pressed.translation.vector.z -= 0.034;
+    world.arm.commanded_world_from_wrist = pressed;
+    let goal = world.hand.goal_rad;
+    world.advance_to(LabTime::from_secs_f64(1.5));
+    goal
 }
 
 /// The index finger's joints.
@@ -30,7 +34,7 @@ fn index_joints() -> Vec<usize> {
 
 #[test]
 fn an_encoder_offset_moves_the_fingertip_as_the_kinematics_says() {
-    let lab = lab();
+    let lab = urdf_lab();
     let mut shared = lab.world().lock();
     let world = &mut shared.world;
     world.set_actuation(ActuationErrors::default());
@@ -65,17 +69,11 @@ fn an_encoder_offset_moves_the_fingertip_as_the_kinematics_says() {
 
 #[test]
 fn a_finger_pressed_into_the_table_sits_off_its_goal_with_the_current_that_holds_the_load() {
-    let lab = lab();
+    let lab = urdf_lab();
     let mut shared = lab.world().lock();
     let world = &mut shared.world;
     world.set_actuation(ActuationErrors::default());
-    world.reset_for_trial();
-    // Lower the hand until the domes press the table (the home pose's lowest dome is 3 cm up).
-    let mut pressed = world.arm.world_from_wrist;
-    pressed.translation.vector.z -= 0.034;
-    world.arm.commanded_world_from_wrist = pressed;
-    let goal = world.hand.goal_rad;
-    world.advance_to(LabTime::from_secs_f64(1.5));
+    let goal = press_the_table(world);
     let depths = world.contacts().map(|contact| contact.max_indentation_mm);
     let index = Finger::Index.index();
     assert!(
@@ -152,4 +150,33 @@ fn joint_torques_match_finite_differences() {
         );
     }
     assert!(analytic.iter().any(|torque| torque.abs() > 0.01));
+}
+
+#[test]
+fn switched_off_errors_leave_the_hand_ideal() {
+    let lab = urdf_lab();
+    let mut shared = lab.world().lock();
+    let world = &mut shared.world;
+    world.set_errors(SimErrors {
+        compliance: false,
+        ..SimErrors::default()
+    });
+    let goal = press_the_table(world);
+    let index = Finger::Index.index();
+    assert!(world.contacts()[index].max_indentation_mm > 0.5);
+    assert_eq!(*world.load_torque_nm(), [0.0; JOINT_COUNT]);
+    for joint in index_joints() {
+        assert!((goal[joint] - world.hand.position_rad[joint]).abs() < 1e-6);
+    }
+    // Switching actuation errors off zeroes the drawn ones, and a restart draws none.
+    world.set_errors(SimErrors {
+        actuation: false,
+        ..SimErrors::default()
+    });
+    assert_eq!(*world.actuation(), ActuationErrors::default());
+    world.restart_for_trial(7);
+    assert_eq!(*world.actuation(), ActuationErrors::default());
+    world.set_errors(SimErrors::default());
+    world.restart_for_trial(7);
+    assert_ne!(*world.actuation(), ActuationErrors::default());
 }

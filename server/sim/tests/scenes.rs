@@ -1,23 +1,11 @@
 //! A scene's parts reach the world: the hand starts where the scene says, the sheet lies where
 //! it is turned, drawn friction decides whether a side drags the sheet.
 
-use std::sync::Arc;
+mod support;
 
 use nalgebra::Vector3;
-use pptac_devices::LabClock;
-use pptac_sim::{
-    ActuationErrors, HandStart, Material, Scene, SheetSpec, SimLab, SimLabConfig, TerrainSpec,
-    UrdfHand,
-};
-
-fn lab() -> SimLab {
-    let hand = Arc::new(UrdfHand::pptac().expect("the embedded URDF loads"));
-    SimLab::new(
-        &SimLabConfig::default(),
-        Arc::new(LabClock::stepped()),
-        hand,
-    )
-}
+use pptac_sim::{ActuationErrors, HandStart, Material, Scene, SheetSpec, SimLab, TerrainSpec};
+use support::lab::urdf_lab;
 
 /// Mean of the four sensor origins' x, y (what the home pose centres over the origin), and
 /// the direction from the thumb's sensor to the index finger's in the horizontal plane,
@@ -38,7 +26,7 @@ fn sensors_centre_and_heading(lab: &SimLab) -> ([f64; 2], f64) {
 
 #[test]
 fn the_hand_starts_where_the_scene_says() {
-    let lab = lab();
+    let lab = urdf_lab();
     let restart = |start: HandStart| {
         let mut world = lab.world().lock();
         world.world.set_scene(&Scene {
@@ -79,7 +67,7 @@ fn a_turned_sheet_covers_its_turned_outline() {
     assert!(sheet.covers(0.0, 0.14));
     assert!(!sheet.covers(0.14, 0.0));
     assert!(sheet.covers(0.04, 0.0));
-    let lab = lab();
+    let lab = urdf_lab();
     let mut world = lab.world().lock();
     world.world.set_scene(&Scene {
         sheet: sheet.clone(),

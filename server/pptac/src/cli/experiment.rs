@@ -49,6 +49,10 @@ pub struct ExperimentArgs {
     /// Run every trial of a cell on the cell's nominal scene instead of a drawn one.
     #[arg(long)]
     pub fixed_scenes: bool,
+    /// Errors of a real lab the sim leaves out, comma-separated (`actuation`, `compliance`,
+    /// `perception_limit`), to measure what each costs.
+    #[arg(long, value_delimiter = ',')]
+    pub without: Option<Vec<String>>,
     /// Grasp settings as JSON, the `settings` of the request (unnamed fields keep their
     /// defaults), e.g. `{"policy_execute_frames": 5}`.
     #[arg(long, value_name = "JSON")]
@@ -169,6 +173,13 @@ fn request_of(args: &ExperimentArgs) -> anyhow::Result<ExperimentRequest> {
     set("seeds", serde_json::json!(args.seeds));
     if args.fixed_scenes {
         set("randomise_scenes", serde_json::json!(false));
+    }
+    if let Some(without) = &args.without {
+        let off: serde_json::Map<String, serde_json::Value> = without
+            .iter()
+            .map(|name| (name.clone(), serde_json::Value::Bool(false)))
+            .collect();
+        set("sim_errors", serde_json::Value::Object(off));
     }
     for (name, json) in [("terrains", &args.terrains), ("settings", &args.settings)] {
         if let Some(json) = json {

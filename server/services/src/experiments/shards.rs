@@ -171,6 +171,8 @@ pub fn merge_shards(shards: &[ShardRecord]) -> ServiceResult<ExperimentRecord> {
         seed: first.request.seed.unwrap_or(1),
         randomised_scenes: first.request.randomise_scenes.unwrap_or(true),
         settings: first.settings.clone(),
+        sim_errors: serde_json::to_value(first.request.sim_errors.unwrap_or_default())
+            .map_err(|error| ServiceError::Internal(format!("sim_errors: {error}")))?,
         trials: Vec::new(),
     };
     for trial in shards.iter().flat_map(|record| &record.trials) {

@@ -1,6 +1,7 @@
 //! `pptac bench ...`: performance figures printed for the docs, one file per benchmark.
 
 mod control_loop;
+mod experiment;
 mod maps;
 mod policy;
 mod slip;
@@ -56,6 +57,16 @@ pub enum BenchCommand {
         #[arg(long)]
         spin: bool,
     },
+    /// The experiment runner: trials per second per controller on the default protocol's
+    /// cells (drawn scenes, oracle sensing).
+    Experiment {
+        /// Trials per cell.
+        #[arg(long, default_value_t = 1)]
+        trials_per_cell: u32,
+        /// Worker threads (default: one per core).
+        #[arg(long)]
+        threads: Option<usize>,
+    },
     /// The binary map stream (/ws/maps): fps per sensor and capture-to-client latency with
     /// real WebSocket clients (target: >= 30 fps a sensor, <= 50 ms added).
     Maps {
@@ -90,6 +101,10 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
             threads,
         } => synth::run(trajectories, threads),
         BenchCommand::Slip { iterations } => slip::run(iterations),
+        BenchCommand::Experiment {
+            trials_per_cell,
+            threads,
+        } => experiment::run(trials_per_cell, threads),
         BenchCommand::Policy { threads, spin } => policy::run(threads.max(1), spin),
         BenchCommand::Maps {
             seconds,
