@@ -225,11 +225,12 @@ test("experiments page: a clear empty state, then a small experiment's success r
       assert.equal(empty.plotsShown, false);
     }
 
-    // Two controllers, two materials x two terrains, one trial each: eight trials.
+    // Two controllers, two materials x two terrains, one trial each: eight trials (open loop
+    // applies on both: the plane and the slope are surfaces it can be planned on).
     const started = await api("POST", "/api/experiments", {
       controllers: ["force_tracking", "open_loop"],
       materials: ["paper", "cloth"],
-      terrains: [{ kind: "plane" }, { kind: "book" }],
+      terrains: [{ kind: "plane" }, { kind: "slope" }],
       trials_per_cell: 1,
     });
     assert.equal(started.total_trials, 8);
@@ -243,7 +244,7 @@ test("experiments page: a clear empty state, then a small experiment's success r
       15_000,
     );
     assert.equal(shown.material.groups, "paper,cloth");
-    assert.equal(shown.terrain.groups, "plane,book");
+    assert.equal(shown.terrain.groups, "plane,slope");
     assert.equal(shown.material.series, "force_tracking,open_loop");
     assert.equal(shown.terrain.bars, 4);
 

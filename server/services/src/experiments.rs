@@ -344,6 +344,13 @@ fn plan(request: &ExperimentRequest) -> ServiceResult<(ExperimentProtocol, Vec<P
             });
         }
     }
+    if !cells.iter().any(|cell| cell.applicable) {
+        return Err(ServiceError::BadRequest(
+            "no cell of this plan runs a trial: open loop is N/A on the book and the uneven \
+             terrain (it needs a surface it can be planned on)"
+                .into(),
+        ));
+    }
     Ok((protocol, cells, trials))
 }
 
@@ -890,6 +897,15 @@ mod tests {
         assert_eq!(total, 120);
         let row = cells[6].row(6, &TrialCounts::default());
         assert!(row.not_applicable && row.trials == 0);
+        let nothing_applies = ExperimentRequest {
+            controllers: Some(vec![GraspMode::OpenLoop]),
+            terrains: Some(vec![TerrainSpec::Spline { seed: 1 }]),
+            ..ExperimentRequest::default()
+        };
+        assert!(matches!(
+            plan(&nothing_applies),
+            Err(ServiceError::BadRequest(_))
+        ));
     }
 
     #[test]

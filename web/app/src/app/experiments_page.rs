@@ -171,23 +171,31 @@ fn fill_table(experiment: &ExperimentRecord) {
         .cells
         .iter()
         .map(|cell| {
-            let rate = if cell.trials > 0 {
-                format!(
-                    "{:.0} %",
-                    100.0 * f64::from(cell.successes) / f64::from(cell.trials)
-                )
+            // A controller that does not apply to the terrain (open loop off plane and
+            // slope) ran no trial there: N/A, as the paper reports it, not 0.
+            let (counts, rate, slips) = if cell.not_applicable {
+                ("N/A".to_owned(), "N/A".to_owned(), "N/A".to_owned())
             } else {
-                "—".to_owned()
+                let rate = if cell.trials > 0 {
+                    format!(
+                        "{:.0} %",
+                        100.0 * f64::from(cell.successes) / f64::from(cell.trials)
+                    )
+                } else {
+                    "—".to_owned()
+                };
+                (
+                    format!("{} / {}", cell.successes, cell.trials),
+                    rate,
+                    format!("{:.1}", cell.mean_slips),
+                )
             };
             format!(
-                "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{} / {}</td><td>{rate}</td><td>{:.1}</td><td>{}</td></tr>",
+                "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{counts}</td><td>{rate}</td><td>{slips}</td><td>{}</td></tr>",
                 escape(&cell.controller),
                 escape(&cell.material),
                 escape(&cell.terrain),
                 cell.layers,
-                cell.successes,
-                cell.trials,
-                cell.mean_slips,
                 cell.aborted
             )
         })
