@@ -465,6 +465,16 @@ impl SimWorld {
         }
     }
 
+    /// The motors' model.
+    pub fn motor(&self) -> &MotorModel {
+        &self.motor
+    }
+
+    /// Replaces the motors' model (a lab's current limit at address 38, a test's).
+    pub fn set_motor(&mut self, motor: MotorModel) {
+        self.motor = motor;
+    }
+
     /// The hand's actuation errors.
     pub fn actuation(&self) -> &ActuationErrors {
         &self.actuation

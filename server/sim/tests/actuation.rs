@@ -1,7 +1,8 @@
 //! The hand's actuation errors reach its links: an encoder offset moves the fingertip as the
 //! kinematics says, a finger pressed into the table sits off its goal by its load over the
-//! position loop's stiffness with the current that balances the load, and the joint torques
-//! match the kinematics' finite differences.
+//! position loop's stiffness with the current that balances the load, a finger loaded past
+//! its current limit's torque stalls, and the joint torques match the kinematics' finite
+//! differences.
 
 mod support;
 
@@ -21,7 +22,8 @@ fn press_the_table(world: &mut SimWorld) -> JointVector {
     pressed.translation.vector.z -= 0.034;
     world.arm.commanded_world_from_wrist = pressed;
     let goal = world.hand.goal_rad;
-    world.advance_to(LabTime::from_secs_f64(1.5));
+    let settled = world.time().as_secs_f64() + 1.5;
+    world.advance_to(LabTime::from_secs_f64(settled));
     goal
 }
 
@@ -179,4 +181,45 @@ fn switched_off_errors_leave_the_hand_ideal() {
     world.set_errors(SimErrors::default());
     world.restart_for_trial(7);
     assert_ne!(*world.actuation(), ActuationErrors::default());
+}
+
+#[test]
+fn a_finger_loaded_past_its_current_limit_stalls_with_the_current_at_the_limit() {
+    let lab = urdf_lab();
+    let mut shared = lab.world().lock();
+    let world = &mut shared.world;
+    world.set_actuation(ActuationErrors::default());
+    let goal = press_the_table(world);
+    let index = index_joints();
+    let mcp = index[1];
+    let load_nm = world.load_torque_nm()[mcp];
+    let held_off_rad = goal[mcp] - world.hand.position_rad[mcp];
+    // The same press with the current limited to a twentieth of the load's torque: the
+    // motor cannot hold, the finger is pushed back until the load falls to what it can give.
+    let motor = *world.motor();
+    let limit_ma = 0.5 * load_nm.abs() / motor.torque_per_current_nm_a * 1e3;
+    world.set_motor(pptac_sim::MotorModel {
+        current_limit_ma: limit_ma,
+        ..motor
+    });
+    let goal = press_the_table(world);
+    let stalled_off_rad = goal[mcp] - world.hand.position_rad[mcp];
+    assert!(
+        stalled_off_rad > held_off_rad + 0.005,
+        "stalled {stalled_off_rad:.4} rad off its goal, held {held_off_rad:.4} rad off"
+    );
+    // Pushed back until the load is what the limited current gives.
+    let limit_nm = limit_ma * 1e-3 * motor.torque_per_current_nm_a;
+    let now_nm = world.load_torque_nm()[mcp].abs();
+    assert!(
+        (now_nm - limit_nm).abs() < 0.2 * limit_nm,
+        "load {now_nm:.4} N m against the limit's {limit_nm:.4} N m (it was {:.4})",
+        load_nm.abs()
+    );
+    assert!(
+        (world.hand.current_ma[mcp].abs() - limit_ma).abs() < 15.0,
+        "{} mA at a limit of {limit_ma:.0} mA",
+        world.hand.current_ma[mcp]
+    );
+    assert!(world.hand.velocity_rad_s[mcp].abs() < 0.01, "it stopped");
 }
