@@ -4,7 +4,7 @@
 //! through the cameras, the tactile pipeline and the slip detector instead.
 
 use pptac_devices::{Finger, LabTime};
-use pptac_sim::{PERCEPTION_LAYER_MM, WorldHandle};
+use pptac_sim::WorldHandle;
 
 use crate::controller::GraspController;
 use crate::types::{GraspCommand, GraspEvent, GraspObservation, Verdict};
@@ -57,16 +57,7 @@ pub fn run_sim_trial(
         }
         let mut shared = lock();
         shared.world.advance_to(LabTime::from_secs_f64(time_s));
-        // The sensor reads no deeper than its perception layer.
-        let readable_mm = if shared.world.errors().perception_limit {
-            PERCEPTION_LAYER_MM
-        } else {
-            f64::INFINITY
-        };
-        let depth = shared
-            .world
-            .contacts()
-            .map(|c| c.max_indentation_mm.min(readable_mm));
+        let depth = shared.world.sensed_indentation_mm();
         // Physics slip and injected slip (`SimFaults::slip_mm_s`) alike.
         let slip = Finger::ALL.map(|finger| shared.is_slipping(finger));
         let q_rad = shared.world.hand.position_rad;

@@ -637,20 +637,14 @@ fn run_slice(
     let mut counts = TrialCounts::default();
     for trial in slice.trials.clone() {
         let (seed, scene) = plan.trial(cell, trial);
-        let result = run_trial(&lab, cell.mode, &plan.settings, models, (&scene, seed))?;
+        let outcome = run_trial(&lab, cell.mode, &plan.settings, models, (&scene, seed))?;
         counts.trials += 1;
-        counts.successes += u32::from(result.success);
-        counts.aborted += u32::from(result.aborted);
-        counts.slips += result.slips;
-        let record = ExperimentTrial {
-            cell: slice.cell,
-            trial,
-            controller: cell.mode.name().to_owned(),
-            seed,
-            scene: serde_json::to_value(&scene)
-                .map_err(|error| ServiceError::Internal(format!("scene: {error}")))?,
-            ..result
-        };
+        counts.successes += u32::from(outcome.success);
+        counts.aborted += u32::from(outcome.aborted);
+        counts.slips += outcome.slips;
+        let scene = serde_json::to_value(&scene)
+            .map_err(|error| ServiceError::Internal(format!("scene: {error}")))?;
+        let record = outcome.record((slice.cell, trial), cell.mode.name(), seed, scene);
         report(&counts, &record);
     }
     Ok(())
@@ -669,15 +663,47 @@ fn private_lab(scene: &Scene, hand: &Arc<UrdfHand>, errors: SimErrors) -> SimLab
     lab
 }
 
+/// What one trial gave.
+struct TrialOutcome {
+    success: bool,
+    aborted: bool,
+    slips: u32,
+    lifted_mm: f64,
+}
+
+impl TrialOutcome {
+    /// The record's row of this outcome: trial `trial` of cell `cell`, run by `controller`
+    /// with `seed` on `scene` (its JSON).
+    fn record(
+        self,
+        (cell, trial): (usize, u32),
+        controller: &str,
+        seed: u64,
+        scene: serde_json::Value,
+    ) -> ExperimentTrial {
+        ExperimentTrial {
+            cell,
+            trial,
+            controller: controller.to_owned(),
+            seed,
+            scene,
+            success: self.success,
+            aborted: self.aborted,
+            slips: self.slips,
+            lifted_mm: self.lifted_mm,
+        }
+    }
+}
+
 /// Runs one trial of `mode` on `lab`'s world restarted on `scene` with `seed`; answers what
-/// it gave (its cell, index, controller and scene left for the caller).
+/// it gave.
 fn run_trial(
     lab: &SimLab,
     mode: GraspMode,
     settings: &GraspSettings,
     models: &TrialModels,
     (scene, seed): (&Scene, u64),
-) -> ServiceResult<ExperimentTrial> {
+) -> ServiceResult<TrialOutcome> {
     let (q, wrist) = {
         let mut world = lab.world().lock();
         world.world.set_scene(scene);
@@ -697,12 +723,7 @@ fn run_trial(
         PolicyInference::Inline,
     )?;
     let outcome = run_sim_trial(lab.world(), controller, 120.0, settings.timeout_s);
-    Ok(ExperimentTrial {
-        cell: 0,
-        trial: 0,
-        controller: String::new(),
-        seed,
-        scene: serde_json::Value::Null,
+    Ok(TrialOutcome {
         success: outcome.pinched && outcome.lifted_m >= SIM_SUCCESS_LIFT_M,
         aborted: outcome.verdict.aborted,
         slips: outcome.slip_count,
@@ -749,14 +770,13 @@ pub fn replay_trial(
             .map_err(|error| ServiceError::Internal(format!("hand kinematics: {error}")))?,
     );
     let lab = private_lab(&scene, &hand, errors);
-    let result = run_trial(&lab, mode, &settings, models, (&scene, kept.seed))?;
-    Ok(ExperimentTrial {
-        cell: kept.cell,
-        trial: kept.trial,
-        controller: kept.controller.clone(),
-        scene: kept.scene.clone(),
-        ..result
-    })
+    let outcome = run_trial(&lab, mode, &settings, models, (&scene, kept.seed))?;
+    Ok(outcome.record(
+        (kept.cell, kept.trial),
+        &kept.controller,
+        kept.seed,
+        kept.scene.clone(),
+    ))
 }
 
 #[cfg(test)]

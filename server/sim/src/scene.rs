@@ -103,6 +103,15 @@ pub fn mix_seed(parts: &[u64]) -> u64 {
     })
 }
 
+/// A uniform draw within +-`spread` (0 for a spread of 0 or less).
+pub(crate) fn uniform_within(rng: &mut impl Rng, spread: f64) -> f64 {
+    if spread > 0.0 {
+        rng.random_range(-spread..=spread)
+    } else {
+        0.0
+    }
+}
+
 /// How far a randomised trial's scene strays from its nominal scene: uniform draws within
 /// +-each figure (docs/simulation.md, "Randomised scenes", gives the reason for each).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -148,13 +157,7 @@ impl SceneSpread {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         // Its own stream for the new surface, so that the other draws do not depend on it.
         let surface_seed = rng.random::<u64>() >> 1;
-        let mut within = |spread: f64| {
-            if spread > 0.0 {
-                rng.random_range(-spread..=spread)
-            } else {
-                0.0
-            }
-        };
+        let mut within = |spread: f64| uniform_within(&mut rng, spread);
         let mut sheet = nominal.sheet.clone();
         sheet.centre_m = sheet
             .centre_m

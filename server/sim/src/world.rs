@@ -9,7 +9,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::hand_model::FingertipKinematics;
 use crate::material::SheetSpec;
-use crate::scene::{HandStart, Scene};
+use crate::scene::{HandStart, Scene, uniform_within};
 use crate::sheet::{DOME_STIFFNESS_N_PER_MM, SheetState, SheetStep};
 use crate::terrain::{Terrain, TerrainSpec};
 
@@ -92,15 +92,8 @@ impl Default for ActuationSpread {
 impl ActuationSpread {
     /// One hand's errors, drawn from `rng`.
     pub fn draw(&self, rng: &mut impl Rng) -> ActuationErrors {
-        let spread = self.joint_offset_rad;
         ActuationErrors {
-            joint_offset_rad: std::array::from_fn(|_| {
-                if spread > 0.0 {
-                    rng.random_range(-spread..=spread)
-                } else {
-                    0.0
-                }
-            }),
+            joint_offset_rad: std::array::from_fn(|_| uniform_within(rng, self.joint_offset_rad)),
             backlash_rad: self.backlash_rad,
         }
     }
@@ -586,6 +579,18 @@ impl SimWorld {
         let row = world_from_sensor.rotation.inverse() * normal;
         let offset_mm = (normal.dot(&world_from_sensor.translation.vector) + offset_m) * 1e3;
         Some((row, offset_mm))
+    }
+
+    /// What each sensor reads of its dome's indentation, mm (`Finger::ALL` order): the true
+    /// deepest indentation, no deeper than the perception layer where the world models it.
+    pub fn sensed_indentation_mm(&self) -> [f64; 4] {
+        let readable_mm = if self.errors.perception_limit {
+            PERCEPTION_LAYER_MM
+        } else {
+            f64::INFINITY
+        };
+        self.contacts
+            .map(|contact| contact.max_indentation_mm.min(readable_mm))
     }
 
     /// Last computed contact of each dome, in `Finger::ALL` order.
