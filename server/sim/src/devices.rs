@@ -589,19 +589,24 @@ fn terrain_field(
     let fold = world.fold_half_space_sensor_mm(sensor, &world_from_sensor);
     let rotation = world_from_sensor.rotation.to_rotation_matrix();
     let z_row = rotation.matrix().row(2).transpose() * 1e-3;
+    // Whether any point within `radius_mm` of `point` may touch: below the highest surface
+    // near the dome, or across the fold's plane (a single point: radius 0).
+    let may_press = |point: &Point3<f64>, radius_mm: f64| {
+        let above_surface = z_row.dot(&point.coords) + centre.z - radius_mm * 1e-3 > highest_m;
+        let clear_of_fold = fold.as_ref().is_none_or(|(row, offset_mm)| {
+            row.dot(&point.coords) + offset_mm + radius_mm * row.norm() <= 0.0
+        });
+        !(above_surface && clear_of_fold)
+    };
     let field = |point: &Point3<f64>, _normal: &Vector3<f64>| {
-        let above_surface = z_row.dot(&point.coords) + centre.z > highest_m;
-        let clear_of_fold = fold
-            .as_ref()
-            .is_none_or(|(row, offset_mm)| row.dot(&point.coords) + offset_mm <= 0.0);
-        if above_surface && clear_of_fold {
+        if !may_press(point, 0.0) {
             return 0.0;
         }
         let depth_mm = world.contact_indentation_mm(sensor, &world_from_sensor, point);
         match relief {
             Some((texture, slip)) if depth_mm > 0.0 => {
                 let world_point = world_from_sensor * Point3::from(point.coords * 1e-3);
-                if world.sheet().covers(world_point.x, world_point.y) {
+                if world.sheet_covers(world_point.x, world_point.y) {
                     texture.textured_indentation_mm(depth_mm, point, slip)
                 } else {
                     depth_mm
@@ -610,7 +615,7 @@ fn terrain_field(
             _ => depth_mm,
         }
     };
-    optics.indentation_field(&field, out);
+    optics.indentation_field_where(&may_press, &field, out);
 }
 
 /// Merges two fields sorted by pixel, keeping the deeper indentation where both press.

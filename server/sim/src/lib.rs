@@ -29,7 +29,7 @@ pub use devices::{
 };
 pub use hand_model::{FingertipKinematics, UrdfHand};
 pub use lab::{JIG_PIN_RADIUS_MM, SimLab, SimLabConfig};
-pub use material::{Material, MaterialProperties, SheetFriction, SheetSpec};
+pub use material::{Material, MaterialProperties, SheetFootprint, SheetFriction, SheetSpec};
 pub use optics::{
     DarkeningLaw, IndentationField, NoiseTable, OpticsParams, SensorOptics, rtac_intrinsics,
 };

@@ -232,11 +232,38 @@ impl SheetSpec {
 
     /// Whether the sheet covers world (x, y).
     pub fn covers(&self, x_m: f64, y_m: f64) -> bool {
-        let (sin, cos) = self.yaw_deg.to_radians().sin_cos();
+        self.footprint().covers(x_m, y_m)
+    }
+
+    /// Where the sheet lies on the table, ready for many [`SheetFootprint::covers`] queries.
+    pub fn footprint(&self) -> SheetFootprint {
+        let (sin_yaw, cos_yaw) = self.yaw_deg.to_radians().sin_cos();
+        SheetFootprint {
+            centre_m: self.centre_m,
+            half_size_m: [self.size_m[0] * 0.5, self.size_m[1] * 0.5],
+            sin_yaw,
+            cos_yaw,
+        }
+    }
+}
+
+/// A sheet's rectangle on the table with its turn's sine and cosine worked out once (the
+/// renderer asks whether the sheet covers a point for every touching dome pixel).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SheetFootprint {
+    centre_m: [f64; 2],
+    half_size_m: [f64; 2],
+    sin_yaw: f64,
+    cos_yaw: f64,
+}
+
+impl SheetFootprint {
+    /// Whether the sheet covers world (x, y), m.
+    pub fn covers(&self, x_m: f64, y_m: f64) -> bool {
         let (dx, dy) = (x_m - self.centre_m[0], y_m - self.centre_m[1]);
         // The point in the sheet's own axes.
-        let along_x = cos * dx + sin * dy;
-        let along_y = -sin * dx + cos * dy;
-        along_x.abs() <= self.size_m[0] * 0.5 && along_y.abs() <= self.size_m[1] * 0.5
+        let along_x = self.cos_yaw * dx + self.sin_yaw * dy;
+        let along_y = -self.sin_yaw * dx + self.cos_yaw * dy;
+        along_x.abs() <= self.half_size_m[0] && along_y.abs() <= self.half_size_m[1]
     }
 }

@@ -230,8 +230,39 @@ pub struct SensorOptics {
     blur_kernel: Vec<f64>,
     noise_sigma: Vec<f32>,
     dome_pixels: Vec<DomePixel>,
+    /// The bounding sphere of each run of [`PIXEL_RUN`] consecutive dome pixels, so that a
+    /// renderer can rule out whole runs at once.
+    dome_pixel_runs: Vec<PixelRunBounds>,
     noise: Arc<NoiseTable>,
     idle_frames: Vec<Vec<u8>>,
+}
+
+/// Dome pixels per run of [`SensorOptics::indentation_field_where`]: about 1 mm of dome along an
+/// image row, small enough that a contact patch rules most runs out.
+const PIXEL_RUN: usize = 16;
+
+/// A sphere holding a run of dome pixels' surface points, sensor frame.
+#[derive(Debug, Clone, Copy)]
+struct PixelRunBounds {
+    centre_sensor_mm: Point3<f64>,
+    radius_mm: f64,
+}
+
+impl PixelRunBounds {
+    fn of(pixels: &[DomePixel]) -> Self {
+        let sum = pixels
+            .iter()
+            .fold(Vector3::zeros(), |sum, pixel| sum + pixel.point_sensor_mm.coords);
+        let centre_sensor_mm = Point3::from(sum / pixels.len().max(1) as f64);
+        let radius_mm = pixels
+            .iter()
+            .map(|pixel| (pixel.point_sensor_mm - centre_sensor_mm).norm())
+            .fold(0.0, f64::max);
+        Self {
+            centre_sensor_mm,
+            radius_mm,
+        }
+    }
 }
 
 impl SensorOptics {
@@ -320,6 +351,7 @@ impl SensorOptics {
             scene,
             blur_kernel,
             noise_sigma,
+            dome_pixel_runs: dome_pixels.chunks(PIXEL_RUN).map(PixelRunBounds::of).collect(),
             dome_pixels,
             noise,
             idle_frames,
@@ -419,10 +451,27 @@ impl SensorOptics {
         indentation_mm: IndentationField<'_>,
         out: &mut Vec<(u32, f32)>,
     ) {
-        for pixel in &self.dome_pixels {
-            let depth_mm = indentation_mm(&pixel.point_sensor_mm, &pixel.normal_sensor);
-            if depth_mm > 0.0 {
-                out.push((pixel.index, depth_mm as f32));
+        self.indentation_field_where(&|_, _| true, indentation_mm, out);
+    }
+
+    /// As [`Self::indentation_field`], skipping the dome pixels of every run whose bounding
+    /// sphere `may_press(centre_sensor_mm, radius_mm)` rules out: a contact presses a small
+    /// patch of the dome, and a sphere test spares the rest its per-pixel evaluation.
+    pub fn indentation_field_where(
+        &self,
+        may_press: &dyn Fn(&Point3<f64>, f64) -> bool,
+        indentation_mm: IndentationField<'_>,
+        out: &mut Vec<(u32, f32)>,
+    ) {
+        for (run, bounds) in self.dome_pixels.chunks(PIXEL_RUN).zip(&self.dome_pixel_runs) {
+            if !may_press(&bounds.centre_sensor_mm, bounds.radius_mm) {
+                continue;
+            }
+            for pixel in run {
+                let depth_mm = indentation_mm(&pixel.point_sensor_mm, &pixel.normal_sensor);
+                if depth_mm > 0.0 {
+                    out.push((pixel.index, depth_mm as f32));
+                }
             }
         }
     }

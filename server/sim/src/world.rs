@@ -8,7 +8,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::hand_model::FingertipKinematics;
-use crate::material::SheetSpec;
+use crate::material::{SheetFootprint, SheetSpec};
 use crate::scene::{HandStart, Scene, uniform_within};
 use crate::sheet::{DOME_STIFFNESS_N_PER_MM, SheetState, SheetStep};
 use crate::terrain::{Terrain, TerrainSpec};
@@ -277,6 +277,8 @@ pub struct SimWorld {
     time: LabTime,
     terrain: Terrain,
     sheet: SheetSpec,
+    /// `sheet`'s rectangle, kept beside it for the per-point coverage queries.
+    sheet_footprint: SheetFootprint,
     hand_start: HandStart,
     motor: MotorModel,
     arm_model: ArmModel,
@@ -346,6 +348,7 @@ impl SimWorld {
         let mut world = Self {
             time: LabTime(0),
             terrain: Terrain::new(terrain),
+            sheet_footprint: sheet.footprint(),
             sheet: sheet.clone(),
             hand_start: HandStart::default(),
             motor: MotorModel::default(),
@@ -414,6 +417,7 @@ impl SimWorld {
         self.terrain = Terrain::new(scene.terrain.clone());
         self.sheet_state = SheetState::new(&scene.sheet);
         self.sheet = scene.sheet.clone();
+        self.sheet_footprint = scene.sheet.footprint();
         self.hand_start = scene.hand_start;
         self.contacts = self.compute_contacts(&self.hand.position_rad, &self.arm.world_from_wrist);
     }
@@ -608,10 +612,15 @@ impl SimWorld {
         self.indenters[sensor.index()] = indenter;
     }
 
+    /// Whether the sheet covers world (x, y), m.
+    pub fn sheet_covers(&self, x_m: f64, y_m: f64) -> bool {
+        self.sheet_footprint.covers(x_m, y_m)
+    }
+
     /// Height of the contact surface (terrain plus the sheet where it lies), world metres.
     pub fn surface_height_m(&self, x_m: f64, y_m: f64) -> f64 {
         let terrain = self.terrain.height_m(x_m, y_m);
-        if self.sheet.covers(x_m, y_m) {
+        if self.sheet_covers(x_m, y_m) {
             terrain + self.sheet.thickness_m()
         } else {
             terrain
