@@ -265,17 +265,28 @@ fn pptac_experiment_runs_a_protocol_without_a_server() {
     assert!(replayed.contains(r#""kind":"spline""#), "{replayed}");
     let missing = run(&["replay", "experiment-000001", "--trial", "4"]);
     assert!(!missing.status.success());
-    // The nominal scenes, every trial alike.
-    let rows = force_tracking_on_paper(&["--fixed-scenes"]);
+    // The nominal scenes, every trial alike, sensed by the oracle.
+    let rows = force_tracking_on_paper(&["--fixed-scenes", "--sensing", "oracle"]);
     assert!(
         rows.iter().all(|row| row.contains(",1,1,1.000,")),
         "force tracking picks up paper on every nominal terrain: {rows:?}"
     );
-    // The record stays in the data folder, where `pptac serve` lists it.
+    // The records stay in the data folder, where `pptac serve` lists them, and say how their
+    // trials sensed: the cameras, pipeline and slip network unless told otherwise.
+    let sensing_of = |id: &str| {
+        let file = data.path().join(format!("experiments/{id}.json"));
+        let text = std::fs::read_to_string(&file).expect("the record is kept");
+        let record: Value = serde_json::from_str(&text).expect("a JSON record");
+        record["sensing"].as_str().map(str::to_owned)
+    };
+    assert_eq!(sensing_of("experiment-000001").as_deref(), Some("pipeline"));
+    assert_eq!(sensing_of("experiment-000002").as_deref(), Some("oracle"));
+    let bad = run(&["--sensing", "psychic"]);
+    assert!(!bad.status.success());
     assert!(
-        data.path()
-            .join("experiments/experiment-000001.json")
-            .is_file()
+        String::from_utf8_lossy(&bad.stderr).contains("sensing"),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
     );
 }
 

@@ -38,5 +38,5 @@ pub use controller::GraspController;
 pub use live_state::{LIVE_STATE_PERIOD_S, LiveStateHistory, PREFIX_FRAMES};
 pub use settings::{GraspMode, GraspSettings, SettingsError};
 #[cfg(feature = "sim")]
-pub use sim_trial::{SimTrialOutcome, run_sim_trial};
+pub use sim_trial::{OracleSensing, SimTrialOutcome, TactileReading, TrialSensing, run_sim_trial};
 pub use types::{GraspCommand, GraspEvent, GraspObservation, Phase, Verdict};

@@ -7,7 +7,8 @@ use std::sync::Arc;
 
 use pptac_devices::{Finger, LabClock};
 use pptac_grasp::{
-    ForceTracking, GraspController, GraspEvent, GraspSettings, SimTrialOutcome, run_sim_trial,
+    ForceTracking, GraspController, GraspEvent, GraspSettings, OracleSensing, SimTrialOutcome,
+    run_sim_trial,
 };
 use pptac_kinematics::HandKinematics;
 use pptac_sim::{Material, SheetSpec, SimLab, SimLabConfig, TerrainSpec, UrdfHand};
@@ -42,7 +43,8 @@ fn run_trial(
         shared.faults.slip_mm_s[Finger::Index.index()] = index_slip_mm_s.map(|speed| [speed, 0.0]);
     }
     let controller = GraspController::new(settings, kinematics, closing, true, None, [0.0, 0.0]);
-    run_sim_trial(&world, controller, RATE_HZ, 60.0)
+    run_sim_trial(&world, controller, &mut OracleSensing, RATE_HZ, 60.0)
+        .expect("the oracle always reads")
 }
 
 fn contacts_reached(events: &[GraspEvent]) -> usize {

@@ -105,13 +105,8 @@ pub fn build(config: &LabConfig) -> Result<Lab, BuildError> {
         match camera {
             CameraConfig::Sim {} => {
                 let sim = sim_lab()?;
-                let optics = sim.optics(finger);
-                let model = SensorModel::default_rtac(
-                    optics.intrinsics(),
-                    &optics.params().nominal_depth_table(),
-                    DEFAULT_FORCE_N_PER_MM,
-                )
-                .device(format!("camera {finger}"), "default sensor model")?;
+                let model = sim_sensor_model(sim, finger)
+                    .device(format!("camera {finger}"), "default sensor model")?;
                 sensor_models.push(Some(model));
                 cameras.push(Box::new(sim.camera(finger)));
             }
@@ -153,12 +148,8 @@ pub fn build(config: &LabConfig) -> Result<Lab, BuildError> {
                 cameras.push(Box::new(camera));
                 // Frames recorded on the sim read back with the sim's model when there is one.
                 let model = match &sim {
-                    Some(sim) => SensorModel::default_rtac(
-                        sim.optics(finger).intrinsics(),
-                        &sim.optics(finger).params().nominal_depth_table(),
-                        DEFAULT_FORCE_N_PER_MM,
-                    )
-                    .device(format!("camera {finger}"), "default sensor model")?,
+                    Some(sim) => sim_sensor_model(sim, finger)
+                        .device(format!("camera {finger}"), "default sensor model")?,
                     None => real_default_model(finger)?,
                 };
                 sensor_models.push(Some(model));
@@ -197,4 +188,18 @@ fn real_default_model(finger: Finger) -> Result<SensorModel, BuildError> {
         DEFAULT_FORCE_N_PER_MM,
     )
     .device(format!("camera {finger}"), "default sensor model")
+}
+
+/// The model of a simulated R-Tac before calibration: its camera's intrinsics, the nominal
+/// pose (each simulated sensor is assembled slightly off it) and the optics' nominal table.
+pub fn sim_sensor_model(
+    sim: &SimLab,
+    finger: Finger,
+) -> Result<SensorModel, pptac_calibration::ReconstructError> {
+    let optics = sim.optics(finger);
+    SensorModel::default_rtac(
+        optics.intrinsics(),
+        &optics.params().nominal_depth_table(),
+        DEFAULT_FORCE_N_PER_MM,
+    )
 }

@@ -130,6 +130,17 @@ impl TactilePipeline {
         Ok(())
     }
 
+    /// Takes the next frame as the no-contact reference again (a default model only): what
+    /// a trial on a restarted world starts from.
+    pub fn retake_reference(&mut self) {
+        if let Some(model) = self.model.as_mut()
+            && !model.calibrated
+        {
+            model.take_reference_from_next_frame = true;
+            self.last = None;
+        }
+    }
+
     /// The no-contact reference in use: `(width, height, grey levels)`; `None` before a
     /// default model has seen its first frame.
     pub fn reference(&self) -> Option<(u32, u32, &[u8])> {

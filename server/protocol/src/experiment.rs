@@ -85,6 +85,47 @@ impl SeedSet {
     }
 }
 
+/// How an experiment's controllers sense the simulated world.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum Sensing {
+    /// Through the live lab's chain (the default): the cameras render each sensor, the
+    /// tactile pipeline reconstructs depth, the slip network decides, a frame late.
+    #[default]
+    Pipeline,
+    /// The world's true indentation and slip, at once: what sensing error costs, by
+    /// difference.
+    Oracle,
+}
+
+impl Sensing {
+    /// The name on the wire, e.g. `pipeline`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Sensing::Pipeline => "pipeline",
+            Sensing::Oracle => "oracle",
+        }
+    }
+
+    /// What records from before sensing was a choice ran with.
+    pub fn of_older_records() -> Self {
+        Sensing::Oracle
+    }
+}
+
+impl std::str::FromStr for Sensing {
+    type Err = String;
+
+    /// `pipeline` or `oracle`.
+    fn from_str(name: &str) -> Result<Self, Self::Err> {
+        [Sensing::Pipeline, Sensing::Oracle]
+            .into_iter()
+            .find(|sensing| sensing.as_str() == name)
+            .ok_or_else(|| format!("sensing must be `pipeline` or `oracle`, got `{name}`"))
+    }
+}
+
 /// One trial of an experiment: which it was, the scene it drew and what it gave. With the
 /// record's `settings` and the cell's controller, enough to run it again exactly
 /// (`pptac experiment replay`, or `POST /api/grasp` with `scene` and `seed` on the live lab).
@@ -187,6 +228,9 @@ pub struct ExperimentRecord {
     #[serde(default)]
     #[cfg_attr(feature = "openapi", schema(value_type = Object))]
     pub sim_errors: serde_json::Value,
+    /// How the controllers sensed the world (`pipeline` or `oracle`).
+    #[serde(default = "Sensing::of_older_records")]
+    pub sensing: Sensing,
     /// Every finished trial, by cell and index.
     #[serde(default)]
     pub trials: Vec<ExperimentTrial>,
@@ -274,6 +318,7 @@ mod tests {
             randomised_scenes: true,
             settings: serde_json::Value::Null,
             sim_errors: serde_json::Value::Null,
+            sensing: Sensing::Pipeline,
             trials: Vec::new(),
         };
         let csv = record.csv();
@@ -301,5 +346,26 @@ mod tests {
             assert_eq!(serde_json::to_value(seeds).unwrap(), seeds.as_str());
         }
         assert_ne!(SeedSet::Development.stream(), SeedSet::Evaluation.stream());
+        for sensing in [Sensing::Pipeline, Sensing::Oracle] {
+            assert_eq!(serde_json::to_value(sensing).unwrap(), sensing.as_str());
+            assert_eq!(sensing.as_str().parse::<Sensing>(), Ok(sensing));
+        }
+        assert!("psychic".parse::<Sensing>().is_err());
+    }
+
+    #[test]
+    fn a_record_from_before_the_sensing_choice_reads_as_oracle() {
+        let mut record = serde_json::json!({
+            "id": "experiment-000001", "status": "done", "protocol": "materials_terrains",
+            "total_trials": 0, "done_trials": 0, "cells": [], "runner": "",
+            "paper_overall_success_rate": 0.875, "elapsed_s": 0.0, "error": null,
+            "seeds": "evaluation", "seed": 1, "randomised_scenes": true,
+            "settings": null, "sim_errors": null, "trials": []
+        });
+        let older: ExperimentRecord = serde_json::from_value(record.clone()).unwrap();
+        assert_eq!(older.sensing, Sensing::Oracle);
+        record["sensing"] = "pipeline".into();
+        let newer: ExperimentRecord = serde_json::from_value(record).unwrap();
+        assert_eq!(newer.sensing, Sensing::Pipeline);
     }
 }

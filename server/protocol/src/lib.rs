@@ -26,7 +26,7 @@ pub use error::ErrorBody;
 pub use event::{LabEvent, LabEventKind, WsMessage};
 pub use experiment::{
     ExperimentCell, ExperimentProtocol, ExperimentRecord, ExperimentStatus, ExperimentTrial,
-    PAPER_OVERALL_SUCCESS_RATE, SeedSet,
+    PAPER_OVERALL_SUCCESS_RATE, SeedSet, Sensing,
 };
 pub use shard::{Shard, ShardError};
 pub use state::{

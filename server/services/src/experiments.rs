@@ -1,6 +1,8 @@
 //! Experiment protocols: many grasp trials over controllers x materials x terrains (or the
-//! paper's layers ablation), run on a private simulated world without cameras (see
-//! `pptac_grasp::run_sim_trial`), tabulated and kept in `<data>/experiments/<id>.json`.
+//! paper's layers ablation), run on a private simulated world stepped faster than real time
+//! (see `pptac_grasp::run_sim_trial`), sensed through the lab's camera, pipeline and slip
+//! chain (`pptac_lab::PipelineSensing`) or an oracle, tabulated and kept in
+//! `<data>/experiments/<id>.json`.
 //!
 //! A plan can also run in shards on several machines (`run_shard`, one part of its trials
 //! each) and be merged into the record a single run gives (`Experiments::merge`): every trial
@@ -16,10 +18,11 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use parking_lot::Mutex;
 use pptac_devices::LabClock;
-use pptac_grasp::{GraspMode, GraspSettings, run_sim_trial};
+use pptac_grasp::{GraspMode, GraspSettings, OracleSensing, TrialSensing, run_sim_trial};
+use pptac_lab::PipelineSensing;
 use pptac_protocol::{
     ExperimentCell, ExperimentProtocol, ExperimentRecord, ExperimentStatus, ExperimentTrial,
-    PAPER_OVERALL_SUCCESS_RATE, SeedSet, Shard,
+    PAPER_OVERALL_SUCCESS_RATE, SeedSet, Sensing, Shard,
 };
 use pptac_sim::{
     Material, Scene, SceneSpread, SheetSpec, SimErrors, SimLab, SimLabConfig, TerrainSpec,
@@ -83,6 +86,12 @@ pub struct ExperimentRequest {
     #[schema(value_type = Option<Object>)]
     #[serde(skip_serializing_if = "Option::is_none")]
     pub sim_errors: Option<SimErrors>,
+    /// How the controllers sense the world: `pipeline` (default: rendered cameras, the
+    /// tactile pipeline and the slip network, a frame late, as in the live lab) or `oracle`
+    /// (the true indentation and slip, at once).
+    #[schema(value_type = Option<String>)]
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sensing: Option<Sensing>,
     /// Every other trial parameter, as for `POST /api/grasp` (docs/grasp.md); unnamed fields
     /// keep their defaults.
     #[schema(value_type = Option<Object>)]
@@ -354,10 +363,24 @@ fn plan(request: &ExperimentRequest) -> ServiceResult<(ExperimentProtocol, Vec<P
     Ok((protocol, cells, trials))
 }
 
-/// How the trials of an experiment run, in words (kept in its record).
-const RUNNER: &str = "fast sim: a private simulated world stepped without cameras, restarted \
-    for each trial on its scene; the controllers read the true dome indentation and an oracle \
-    slip signal; the policy runs inline (lab time waits for it)";
+/// How the trials of an experiment sensing with `sensing` run, in words (kept in its record).
+fn runner(sensing: Sensing) -> String {
+    let senses = match sensing {
+        Sensing::Pipeline => {
+            "the controllers sense through the lab's chain: rendered camera frames at 120 Hz, \
+             the tactile pipeline on each sensor's default model, the slip network, each \
+             reading a frame late"
+        }
+        Sensing::Oracle => {
+            "the controllers read the true dome indentation (to the 2 mm perception layer) and \
+             an oracle slip signal, at once"
+        }
+    };
+    format!(
+        "fast sim: a private simulated world stepped faster than real time, restarted for each \
+         trial on its scene; {senses}; the policy runs inline (lab time waits for it)"
+    )
+}
 
 /// Experiments in `<data>/experiments`, one running at a time.
 pub struct Experiments {
@@ -406,7 +429,7 @@ impl Experiments {
                 .filter(|(_, cell)| !cell.applicable)
                 .map(|(index, cell)| cell.row(index, &TrialCounts::default()))
                 .collect(),
-            runner: RUNNER.into(),
+            runner: runner(plan.sensing),
             paper_overall_success_rate: PAPER_OVERALL_SUCCESS_RATE,
             elapsed_s: 0.0,
             error: None,
@@ -417,6 +440,7 @@ impl Experiments {
                 .map_err(|error| ServiceError::Internal(format!("settings: {error}")))?,
             sim_errors: serde_json::to_value(plan.errors)
                 .map_err(|error| ServiceError::Internal(format!("sim_errors: {error}")))?,
+            sensing: plan.sensing,
             trials: Vec::new(),
         };
         self.save(&record)?;
@@ -514,6 +538,7 @@ struct Plan {
     seeds: SeedSet,
     spread: Option<SceneSpread>,
     errors: SimErrors,
+    sensing: Sensing,
 }
 
 /// Mixed into a trial's seed for its scene's draw, so that the scene's and the noise's
@@ -573,6 +598,7 @@ fn prepare(
             .unwrap_or(true)
             .then(SceneSpread::default),
         errors: request.sim_errors.unwrap_or_default(),
+        sensing: request.sensing.unwrap_or_default(),
     };
     Ok((protocol, plan))
 }
@@ -634,10 +660,18 @@ fn run_slice(
 ) -> ServiceResult<()> {
     let cell = &plan.cells[slice.cell];
     let lab = private_lab(&cell.nominal, hand, plan.errors);
+    let mut sensing = LabSensing::new(plan.sensing, &lab)?;
     let mut counts = TrialCounts::default();
     for trial in slice.trials.clone() {
         let (seed, scene) = plan.trial(cell, trial);
-        let outcome = run_trial(&lab, cell.mode, &plan.settings, models, (&scene, seed))?;
+        let outcome = run_trial(
+            &lab,
+            &mut sensing,
+            cell.mode,
+            &plan.settings,
+            models,
+            (&scene, seed),
+        )?;
         counts.trials += 1;
         counts.successes += u32::from(outcome.success);
         counts.aborted += u32::from(outcome.aborted);
@@ -661,6 +695,37 @@ fn private_lab(scene: &Scene, hand: &Arc<UrdfHand>, errors: SimErrors) -> SimLab
     let lab = SimLab::new(&config, Arc::new(LabClock::stepped()), hand.clone());
     lab.world().lock().world.set_errors(errors);
     lab
+}
+
+/// The sensing of one private lab, kept from trial to trial (the pipeline's models and
+/// network are loaded once).
+enum LabSensing {
+    Oracle(OracleSensing),
+    Pipeline(Box<PipelineSensing>),
+}
+
+impl LabSensing {
+    /// `sensing` on `lab`; unavailable when the slip network cannot be loaded.
+    fn new(sensing: Sensing, lab: &SimLab) -> ServiceResult<Self> {
+        Ok(match sensing {
+            Sensing::Oracle => LabSensing::Oracle(OracleSensing),
+            Sensing::Pipeline => LabSensing::Pipeline(Box::new(
+                PipelineSensing::new(lab)
+                    .map_err(|error| ServiceError::Unavailable(format!("sensing: {error}")))?,
+            )),
+        })
+    }
+
+    /// Ready for a trial on the world just restarted.
+    fn start_trial(&mut self) -> &mut dyn TrialSensing {
+        match self {
+            LabSensing::Oracle(oracle) => oracle,
+            LabSensing::Pipeline(pipeline) => {
+                pipeline.start_trial();
+                pipeline.as_mut()
+            }
+        }
+    }
 }
 
 /// What one trial gave.
@@ -695,10 +760,11 @@ impl TrialOutcome {
     }
 }
 
-/// Runs one trial of `mode` on `lab`'s world restarted on `scene` with `seed`; answers what
-/// it gave.
+/// Runs one trial of `mode` on `lab`'s world restarted on `scene` with `seed`, sensing it
+/// through `sensing`; answers what it gave.
 fn run_trial(
     lab: &SimLab,
+    sensing: &mut LabSensing,
     mode: GraspMode,
     settings: &GraspSettings,
     models: &TrialModels,
@@ -722,7 +788,14 @@ fn run_trial(
         seed,
         PolicyInference::Inline,
     )?;
-    let outcome = run_sim_trial(lab.world(), controller, 120.0, settings.timeout_s);
+    let outcome = run_sim_trial(
+        lab.world(),
+        controller,
+        sensing.start_trial(),
+        120.0,
+        settings.timeout_s,
+    )
+    .map_err(|error| ServiceError::Internal(format!("sensing failed: {error}")))?;
     Ok(TrialOutcome {
         success: outcome.pinched && outcome.lifted_m >= SIM_SUCCESS_LIFT_M,
         aborted: outcome.verdict.aborted,
@@ -770,7 +843,15 @@ pub fn replay_trial(
             .map_err(|error| ServiceError::Internal(format!("hand kinematics: {error}")))?,
     );
     let lab = private_lab(&scene, &hand, errors);
-    let outcome = run_trial(&lab, mode, &settings, models, (&scene, kept.seed))?;
+    let mut sensing = LabSensing::new(record.sensing, &lab)?;
+    let outcome = run_trial(
+        &lab,
+        &mut sensing,
+        mode,
+        &settings,
+        models,
+        (&scene, kept.seed),
+    )?;
     Ok(outcome.record(
         (kept.cell, kept.trial),
         &kept.controller,

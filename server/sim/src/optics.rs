@@ -250,9 +250,9 @@ struct PixelRunBounds {
 
 impl PixelRunBounds {
     fn of(pixels: &[DomePixel]) -> Self {
-        let sum = pixels
-            .iter()
-            .fold(Vector3::zeros(), |sum, pixel| sum + pixel.point_sensor_mm.coords);
+        let sum = pixels.iter().fold(Vector3::zeros(), |sum, pixel| {
+            sum + pixel.point_sensor_mm.coords
+        });
         let centre_sensor_mm = Point3::from(sum / pixels.len().max(1) as f64);
         let radius_mm = pixels
             .iter()
@@ -351,7 +351,10 @@ impl SensorOptics {
             scene,
             blur_kernel,
             noise_sigma,
-            dome_pixel_runs: dome_pixels.chunks(PIXEL_RUN).map(PixelRunBounds::of).collect(),
+            dome_pixel_runs: dome_pixels
+                .chunks(PIXEL_RUN)
+                .map(PixelRunBounds::of)
+                .collect(),
             dome_pixels,
             noise,
             idle_frames,
@@ -463,7 +466,11 @@ impl SensorOptics {
         indentation_mm: IndentationField<'_>,
         out: &mut Vec<(u32, f32)>,
     ) {
-        for (run, bounds) in self.dome_pixels.chunks(PIXEL_RUN).zip(&self.dome_pixel_runs) {
+        for (run, bounds) in self
+            .dome_pixels
+            .chunks(PIXEL_RUN)
+            .zip(&self.dome_pixel_runs)
+        {
             if !may_press(&bounds.centre_sensor_mm, bounds.radius_mm) {
                 continue;
             }

@@ -27,7 +27,7 @@ use pptac_protocol::{LabEvent, LabEventKind};
 use tokio::sync::{broadcast, watch};
 
 use crate::hold::{Command, Hold};
-use crate::slip_worker::SlipWorker;
+use crate::slip_worker::{SlipReadings, SlipWorker};
 use crate::tactile::{SensorModel, TactileEstimate, TactilePipeline};
 use health::DeviceHealth;
 use timing::Timing;
@@ -213,10 +213,8 @@ struct ControlLoop {
     timing: Timing,
     recorder: Option<Arc<pptac_recorder::RecorderHandle>>,
     trial: Option<trial::RunningTrial>,
-    /// Latest slip probability per sensor (`None` without a slip detector).
-    p_slip: [Option<f64>; 4],
-    /// Whether each sensor slips now.
-    slip: [bool; 4],
+    /// Latest slip probability per sensor and whether each slips now.
+    slip: SlipReadings,
     /// Each pipeline's no-contact reference as last copied, and the version copied.
     references: [Option<TactileFrame>; 4],
     reference_versions: [Option<u64>; 4],
@@ -313,8 +311,7 @@ impl ControlLoop {
             timing: Timing::new(),
             recorder: None,
             trial: None,
-            p_slip: [None; 4],
-            slip: [false; 4],
+            slip: SlipReadings::default(),
             references: Default::default(),
             reference_versions: [None; 4],
             first_camera: 0,
@@ -586,8 +583,7 @@ impl ControlLoop {
             Ok(decisions) => decisions,
             Err(reason) => {
                 self.devices.slip = Err(reason.clone());
-                self.p_slip = [None; 4];
-                self.slip = [false; 4];
+                self.slip = SlipReadings::default();
                 self.emit(Some(LabEvent {
                     time_s,
                     kind: LabEventKind::SlipUnavailable,
@@ -597,36 +593,21 @@ impl ControlLoop {
                 return;
             }
         };
-        // No contact, no slip: the worker does not run for a sensor that touches nothing.
-        for (i, estimate) in self.tactile.iter().enumerate() {
-            if !estimate.contact {
-                self.p_slip[i] = Some(0.0);
-                self.slip[i] = false;
-            }
-        }
-        for decision in decisions.into_iter().flatten() {
-            let i = decision.sensor.index();
-            if !self.tactile[i].contact {
-                continue;
-            }
-            let was = self.slip[i];
-            self.p_slip[i] = Some(f64::from(decision.p_slip));
-            self.slip[i] = decision.slip;
-            if decision.slip && !was {
-                self.emit(Some(LabEvent {
-                    time_s,
-                    kind: LabEventKind::Slip,
-                    detail: format!(
-                        "slip on {} (P_slip {:.2})",
-                        decision.sensor, decision.p_slip
-                    ),
-                    data: Some(serde_json::json!({
-                        "sensor": decision.sensor.name(),
-                        "p_slip": decision.p_slip,
-                        "time_s": time_s,
-                    })),
-                }));
-            }
+        let contact = self.tactile.map(|estimate| estimate.contact);
+        for decision in self.slip.update(decisions, contact) {
+            self.emit(Some(LabEvent {
+                time_s,
+                kind: LabEventKind::Slip,
+                detail: format!(
+                    "slip on {} (P_slip {:.2})",
+                    decision.sensor, decision.p_slip
+                ),
+                data: Some(serde_json::json!({
+                    "sensor": decision.sensor.name(),
+                    "p_slip": decision.p_slip,
+                    "time_s": time_s,
+                })),
+            }));
         }
     }
 }

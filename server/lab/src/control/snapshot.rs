@@ -91,8 +91,8 @@ impl ControlLoop {
                     captured_at_s: estimate.captured_at_s,
                     frame_rate_hz: self.frame_times[i].len() as f64,
                     calibrated: self.pipelines[i].calibrated(),
-                    p_slip: self.p_slip[i],
-                    slip: self.slip[i],
+                    p_slip: self.slip.p_slip[i],
+                    slip: self.slip.slip[i],
                 }
             })
             .collect();
@@ -172,7 +172,7 @@ impl ControlLoop {
             wrist_pose: pose(&self.arm.wrist.world_from_wrist),
             wrist_command: pose(&self.command.world_from_wrist_target),
             d_tac_mm: self.tactile.map(|estimate| estimate.deformation_depth_mm),
-            p_slip: self.p_slip.map(|p| p.unwrap_or(f64::NAN)),
+            p_slip: self.slip.p_slip.map(|p| p.unwrap_or(f64::NAN)),
             force_n: self.tactile.map(|estimate| estimate.force_n),
             phase: if self.estop {
                 "estop".to_owned()

@@ -192,8 +192,8 @@ impl ControlLoop {
             q_rad: &self.hand.position_rad,
             world_from_wrist: &self.arm.wrist.world_from_wrist,
             deformation_depth_mm: self.tactile.map(|estimate| estimate.deformation_depth_mm),
-            p_slip: self.p_slip,
-            slip: self.slip,
+            p_slip: self.slip.p_slip,
+            slip: self.slip.slip,
         };
         running.active.controller.tick(&observation, &mut command);
         self.command.joint_goal_rad = command.joint_goal_rad;

@@ -10,7 +10,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
-use pptac_protocol::{ExperimentRecord, Shard};
+use pptac_protocol::{ExperimentRecord, Sensing, Shard};
 use pptac_services::experiments::{ExperimentRequest, Experiments, ShardRecord};
 
 /// Options of `pptac experiment`; each plan option maps onto the field of
@@ -53,6 +53,10 @@ pub struct ExperimentArgs {
     /// `perception_limit`), to measure what each costs.
     #[arg(long, value_delimiter = ',')]
     pub without: Option<Vec<String>>,
+    /// `pipeline` (default: the cameras, the tactile pipeline and the slip network, a frame
+    /// late) or `oracle` (the true indentation and slip, at once).
+    #[arg(long)]
+    pub sensing: Option<Sensing>,
     /// Grasp settings as JSON, the `settings` of the request (unnamed fields keep their
     /// defaults), e.g. `{"policy_execute_frames": 5}`.
     #[arg(long, value_name = "JSON")]
@@ -171,6 +175,7 @@ fn request_of(args: &ExperimentArgs) -> anyhow::Result<ExperimentRequest> {
     set("target_depth_mm", serde_json::json!(args.target_depth_mm));
     set("seed", serde_json::json!(args.seed));
     set("seeds", serde_json::json!(args.seeds));
+    set("sensing", serde_json::json!(args.sensing));
     if args.fixed_scenes {
         set("randomise_scenes", serde_json::json!(false));
     }

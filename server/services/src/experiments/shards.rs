@@ -12,7 +12,7 @@ use pptac_protocol::{
 use serde::{Deserialize, Serialize};
 
 use super::{
-    ExperimentRequest, RUNNER, TrialCounts, plan, planned_trials, prepare, run_slices, shard_slices,
+    ExperimentRequest, TrialCounts, plan, planned_trials, prepare, run_slices, shard_slices,
 };
 use crate::error::{ServiceError, ServiceResult};
 use crate::trials::TrialModels;
@@ -160,7 +160,7 @@ pub fn merge_shards(shards: &[ShardRecord]) -> ServiceResult<ExperimentRecord> {
             .enumerate()
             .map(|(index, (cell, counts))| cell.row(index, counts))
             .collect(),
-        runner: RUNNER.into(),
+        runner: super::runner(first.request.sensing.unwrap_or_default()),
         paper_overall_success_rate: PAPER_OVERALL_SUCCESS_RATE,
         elapsed_s: shards
             .iter()
@@ -173,6 +173,7 @@ pub fn merge_shards(shards: &[ShardRecord]) -> ServiceResult<ExperimentRecord> {
         settings: first.settings.clone(),
         sim_errors: serde_json::to_value(first.request.sim_errors.unwrap_or_default())
             .map_err(|error| ServiceError::Internal(format!("sim_errors: {error}")))?,
+        sensing: first.request.sensing.unwrap_or_default(),
         trials: Vec::new(),
     };
     for trial in shards.iter().flat_map(|record| &record.trials) {
