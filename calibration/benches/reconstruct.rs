@@ -4,7 +4,8 @@
 //! real sensor-1 reference and its 30 jig captures are the frames (calibrated with the
 //! default camera model, refraction), otherwise rendered ball presses with noise on a
 //! synthetic reference. Each with the plain table and with the heaviest per-frame path
-//! (brightness scaling and the blur correction for 2 px).
+//! (brightness scaling and the blur correction for 2 px), each with the deformed surface (the
+//! live maps) and with depth only (the experiment runner).
 
 use std::hint::black_box;
 use std::path::PathBuf;
@@ -66,11 +67,32 @@ fn synthetic_frames(projection: &SurfaceProjection) -> (Vec<u8>, Vec<Vec<u8>>) {
     (reference, frames)
 }
 
+/// Which outputs a timing reconstructs.
+#[derive(Clone, Copy)]
+enum Outputs {
+    /// Depth, deformed points and normals (the live lab's maps).
+    Surface,
+    /// Depth and the summary only (the experiment runner).
+    DepthOnly,
+}
+
 /// Times `reconstruct_into` for four sensors on `frames` and on the reference; prints
 /// ms/frame.
-fn time_frames(label: &str, reconstructor: &Reconstructor, reference: &[u8], frames: &[Vec<u8>]) {
+fn time_frames(
+    label: &str,
+    outputs: Outputs,
+    reconstructor: &Reconstructor,
+    reference: &[u8],
+    frames: &[Vec<u8>],
+) {
     let sensors: Vec<Reconstructor> = (0..SENSORS).map(|_| reconstructor.clone()).collect();
-    let mut buffers: Vec<_> = sensors.iter().map(|s| s.new_buffers()).collect();
+    let mut buffers: Vec<_> = sensors
+        .iter()
+        .map(|s| match outputs {
+            Outputs::Surface => s.new_buffers(),
+            Outputs::DepthOnly => s.new_depth_buffers(),
+        })
+        .collect();
     let mut contact = 0usize;
     // Warm-up, then timed rounds; one round = one frame for each of the four sensors.
     for round in 0..30 {
@@ -221,6 +243,13 @@ fn main() {
             "Reconstructor::from_projection ({label}): {:.1} ms",
             start.elapsed().as_secs_f64() * 1e3
         );
-        time_frames(label, &reconstructor, &reference, &frames);
+        time_frames(label, Outputs::Surface, &reconstructor, &reference, &frames);
+        time_frames(
+            &format!("{label}, depth only"),
+            Outputs::DepthOnly,
+            &reconstructor,
+            &reference,
+            &frames,
+        );
     }
 }

@@ -85,9 +85,11 @@ pub struct ReconstructionBuffers {
     /// Indentation depth, mm, in the depth table's measure (along the pixel's ray, the paper's
     /// M, or along the surface normal); 0 without contact, NaN outside the mask.
     pub depth_mm: Vec<f32>,
-    /// Deformed surface point, sensor frame, mm; NaN outside the mask.
+    /// Deformed surface point, sensor frame, mm; NaN outside the mask. Empty in buffers from
+    /// [`Reconstructor::new_depth_buffers`].
     pub points_sensor_mm: Vec<[f32; 3]>,
-    /// Outward unit normal of the deformed surface, sensor frame; NaN outside the mask.
+    /// Outward unit normal of the deformed surface, sensor frame; NaN outside the mask. Empty
+    /// in buffers from [`Reconstructor::new_depth_buffers`].
     pub normals_sensor: Vec<[f32; 3]>,
     /// Pixels in contact in the last frame.
     pub contact_pixels: Vec<u32>,
@@ -106,6 +108,13 @@ pub struct ReconstructionBuffers {
     box_row: Vec<i16>,
     stamp: Vec<u32>,
     frame_counter: u32,
+}
+
+impl ReconstructionBuffers {
+    /// Whether these buffers hold the deformed surface (points and normals) besides depth.
+    pub fn has_surface(&self) -> bool {
+        !self.normals_sensor.is_empty()
+    }
 }
 
 /// Precomputed per-pixel model of one sensor.
@@ -353,15 +362,10 @@ impl Reconstructor {
         self.region.as_ref()
     }
 
-    /// Fresh output buffers in the no-contact state.
+    /// Fresh output buffers in the no-contact state: depth, deformed points and normals.
     pub fn new_buffers(&self) -> ReconstructionBuffers {
         let count = self.usable.len();
         ReconstructionBuffers {
-            depth_mm: self
-                .usable
-                .iter()
-                .map(|u| if *u { 0.0 } else { f32::NAN })
-                .collect(),
             points_sensor_mm: (0..count)
                 .map(|i| {
                     if self.usable[i] {
@@ -380,6 +384,23 @@ impl Reconstructor {
                     }
                 })
                 .collect(),
+            ..self.new_depth_buffers()
+        }
+    }
+
+    /// Fresh output buffers for the summary and the depth map only, without the deformed
+    /// surface: what a reader of d_tac and contact needs (the experiment runner), at a
+    /// fraction of the per-contact-pixel work (no points, no normals).
+    pub fn new_depth_buffers(&self) -> ReconstructionBuffers {
+        let count = self.usable.len();
+        ReconstructionBuffers {
+            depth_mm: self
+                .usable
+                .iter()
+                .map(|u| if *u { 0.0 } else { f32::NAN })
+                .collect(),
+            points_sensor_mm: Vec::new(),
+            normals_sensor: Vec::new(),
             contact_pixels: Vec::with_capacity(count / 8),
             touched: Vec::with_capacity(count / 8),
             hits: Vec::with_capacity(count / 8),
@@ -394,9 +415,9 @@ impl Reconstructor {
     }
 
     /// Reconstructs one frame (row-major 8-bit grey, width * height) into `out`, which must
-    /// come from [`Reconstructor::new_buffers`] of this reconstructor (after a reference change
-    /// too: buffers stay valid). Allocates nothing once the buffers have grown to the contact
-    /// size.
+    /// come from [`Reconstructor::new_buffers`] (or [`Reconstructor::new_depth_buffers`]: then
+    /// no points and normals) of this reconstructor (after a reference change too: buffers stay
+    /// valid). Allocates nothing once the buffers have grown to the contact size.
     pub fn reconstruct_into(
         &self,
         frame: &[u8],
@@ -409,17 +430,20 @@ impl Reconstructor {
                 expected: self.usable.len(),
             });
         }
+        let surface = out.has_surface();
         // Undo the previous frame.
         for &i in &out.touched {
             let i = i as usize;
             let usable = self.usable[i];
             out.depth_mm[i] = if usable { 0.0 } else { f32::NAN };
-            out.points_sensor_mm[i] = if usable { self.surface_points[i] } else { NAN3 };
-            out.normals_sensor[i] = if usable {
-                self.reference_normals[i]
-            } else {
-                NAN3
-            };
+            if surface {
+                out.points_sensor_mm[i] = if usable { self.surface_points[i] } else { NAN3 };
+                out.normals_sensor[i] = if usable {
+                    self.reference_normals[i]
+                } else {
+                    NAN3
+                };
+            }
         }
         out.touched.clear();
         out.contact_pixels.clear();
@@ -448,12 +472,15 @@ impl Reconstructor {
                 continue;
             }
             out.depth_mm[i] = depth;
-            let (s, r) = (self.surface_points[i], self.displacement_sensor[i]);
-            out.points_sensor_mm[i] = [
-                s[0] - depth * r[0],
-                s[1] - depth * r[1],
-                s[2] - depth * r[2],
-            ];
+            let s = self.surface_points[i];
+            if surface {
+                let r = self.displacement_sensor[i];
+                out.points_sensor_mm[i] = [
+                    s[0] - depth * r[0],
+                    s[1] - depth * r[1],
+                    s[2] - depth * r[2],
+                ];
+            }
             out.contact_pixels.push(pixel);
             summary.deformation_depth_mm = summary.deformation_depth_mm.max(depth);
             summary.contact_area_mm2 += self.pixel_area_mm2[i];
@@ -466,6 +493,10 @@ impl Reconstructor {
         summary.force_n = self.force_n_per_mm * summary.deformation_depth_mm;
         if centroid_weight > 0.0 {
             summary.contact_centroid_sensor_mm = centroid.map(|c| c / centroid_weight);
+        }
+        if !surface {
+            out.touched.extend_from_slice(&out.contact_pixels);
+            return Ok(summary);
         }
         // Normals of the contact pixels and their 4-neighbours (whose differences changed).
         let w = self.width as usize;
@@ -820,6 +851,47 @@ mod tests {
                 .reconstruct_into(&frame[1..], &mut buffers)
                 .is_err()
         );
+    }
+
+    #[test]
+    fn depth_buffers_give_the_full_buffers_summary_and_depth_and_reset() {
+        let cam = rtac_intrinsics();
+        let projection = SurfaceProjection::compute(
+            &cam,
+            &rtac_nominal_camera_from_sensor(),
+            &DomeSurface::Analytic(AnalyticDome::rtac_default()),
+        );
+        let reference = vec![180u8; 640 * 480];
+        let reconstructor = Reconstructor::from_projection(
+            &projection,
+            None,
+            &DepthTable::linear(0.01, 6.0),
+            2.0,
+            &reference,
+        )
+        .unwrap();
+        let centre = Point3::new(0.3, -0.2, 21.1) + nalgebra::Vector3::z() * (4.0 - 0.8);
+        let frame: Vec<u8> = ball_indentation_mm(&projection, &centre, 4.0)
+            .iter()
+            .map(|d| (180.0 - d / 0.01).round().clamp(0.0, 255.0) as u8)
+            .collect();
+        let mut full = reconstructor.new_buffers();
+        let mut depth_only = reconstructor.new_depth_buffers();
+        assert!(full.has_surface() && !depth_only.has_surface());
+        for image in [&frame, &reference, &frame, &reference] {
+            let expected = reconstructor.reconstruct_into(image, &mut full).unwrap();
+            let got = reconstructor
+                .reconstruct_into(image, &mut depth_only)
+                .unwrap();
+            assert_eq!(format!("{got:?}"), format!("{expected:?}"));
+            assert!(
+                full.depth_mm
+                    .iter()
+                    .zip(&depth_only.depth_mm)
+                    .all(|(a, b)| a == b || (a.is_nan() && b.is_nan()))
+            );
+        }
+        assert!(depth_only.normals_sensor.is_empty() && depth_only.points_sensor_mm.is_empty());
     }
 
     #[test]

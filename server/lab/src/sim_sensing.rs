@@ -43,13 +43,14 @@ pub struct PipelineSensing {
 
 impl PipelineSensing {
     /// The chain of `lab`'s four sensors on their default (uncalibrated) models, with the
-    /// committed slip network; the error says what could not be loaded.
+    /// committed slip network; the error says what could not be loaded. The pipelines
+    /// reconstruct depth only: the controllers read d_tac and contact, never the normals.
     pub fn new(lab: &SimLab) -> Result<Self, String> {
         let mut pipelines: [TactilePipeline; 4] = Default::default();
         for finger in Finger::ALL {
             let model = sim_sensor_model(lab, finger)
                 .map_err(|error| format!("sensor model of {finger}: {error}"))?;
-            pipelines[finger.index()] = TactilePipeline::new(Some(model));
+            pipelines[finger.index()] = TactilePipeline::depth_only(model);
         }
         let mut sensing = Self {
             world: lab.world().clone(),

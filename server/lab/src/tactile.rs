@@ -92,26 +92,42 @@ pub struct TactilePipeline {
     reference_version: u64,
     /// The image last reconstructed and its reading, while the buffers still hold its maps.
     last: Option<(Arc<[u8]>, TactileEstimate)>,
+    /// Reconstructs depth only, without the deformed surface (no normal map).
+    depth_only: bool,
 }
 
 impl TactilePipeline {
     /// A pipeline running `model` (or nothing, reporting zeros, without one).
     pub fn new(model: Option<SensorModel>) -> Self {
-        let buffers = model
-            .as_ref()
-            .map(|model| model.reconstructor.new_buffers());
-        Self {
-            model,
-            buffers,
+        Self::with_outputs(model, false)
+    }
+
+    /// A pipeline running `model` for its readings and depth map only, without the deformed
+    /// surface and its normal map ([`Self::normal_map`] is `None`): what a reader of d_tac and
+    /// contact needs, such as the experiment runner, for less work per contact pixel.
+    pub fn depth_only(model: SensorModel) -> Self {
+        Self::with_outputs(Some(model), true)
+    }
+
+    fn with_outputs(model: Option<SensorModel>, depth_only: bool) -> Self {
+        let mut pipeline = Self {
+            model: None,
+            buffers: None,
             last_error: None,
             reference_version: 0,
             last: None,
+            depth_only,
+        };
+        if let Some(model) = &model {
+            pipeline.buffers = Some(new_buffers(&model.reconstructor, depth_only));
         }
+        pipeline.model = model;
+        pipeline
     }
 
     /// Switches to another model at the next frame (no restart).
     pub fn set_model(&mut self, model: SensorModel) {
-        self.buffers = Some(model.reconstructor.new_buffers());
+        self.buffers = Some(new_buffers(&model.reconstructor, self.depth_only));
         self.model = Some(model);
         self.reference_version += 1;
         self.last = None;
@@ -124,8 +140,10 @@ impl TactilePipeline {
             model.reconstructor.set_reference(pixels)?;
             model.take_reference_from_next_frame = false;
             self.reference_version += 1;
-            self.buffers = Some(model.reconstructor.new_buffers());
             self.last = None;
+        }
+        if let Some(model) = &self.model {
+            self.buffers = Some(new_buffers(&model.reconstructor, self.depth_only));
         }
         Ok(())
     }
@@ -173,10 +191,12 @@ impl TactilePipeline {
             .map(|buffers| buffers.depth_mm.as_slice())
     }
 
-    /// Per-pixel unit normals of the last frame, sensor frame.
+    /// Per-pixel unit normals of the last frame, sensor frame; `None` without a model or for
+    /// a [`Self::depth_only`] pipeline.
     pub fn normal_map(&self) -> Option<&[[f32; 3]]> {
         self.buffers
             .as_ref()
+            .filter(|buffers| buffers.has_surface())
             .map(|buffers| buffers.normals_sensor.as_slice())
     }
 
@@ -202,6 +222,7 @@ impl TactilePipeline {
             };
         }
         self.last = None;
+        let depth_only = self.depth_only;
         let (Some(model), Some(buffers)) = (self.model.as_mut(), self.buffers.as_mut()) else {
             return estimate;
         };
@@ -213,7 +234,7 @@ impl TactilePipeline {
             model.take_reference_from_next_frame = false;
             self.reference_version += 1;
             // Buffers keep the masks of the reference they were made with.
-            *buffers = model.reconstructor.new_buffers();
+            *buffers = new_buffers(&model.reconstructor, depth_only);
         }
         match model.reconstructor.reconstruct_into(&frame.pixels, buffers) {
             Ok(summary) => {
@@ -224,6 +245,15 @@ impl TactilePipeline {
             Err(error) => self.last_error = Some(error.to_string()),
         }
         estimate
+    }
+}
+
+/// Buffers for `reconstructor`: depth only, or with the deformed surface.
+fn new_buffers(reconstructor: &Reconstructor, depth_only: bool) -> ReconstructionBuffers {
+    if depth_only {
+        reconstructor.new_depth_buffers()
+    } else {
+        reconstructor.new_buffers()
     }
 }
 
