@@ -153,6 +153,13 @@ pub enum Terrain {
         /// Where the surface sits relative to the pinch.
         frame: PinchFrame,
     },
+    /// A world plane through the table's origin, h = gradient . (x, y): a known slope of any
+    /// angle and direction (or the table, at zero gradient), as a lab plans an open-loop
+    /// motion on the terrain it set up.
+    Plane {
+        /// (dh/dx, dh/dy), metres per metre.
+        gradient: [f64; 2],
+    },
 }
 
 impl Terrain {
@@ -191,6 +198,8 @@ impl Terrain {
         match self {
             Terrain::Tracks(_) => TerrainKind::RandomTracks,
             Terrain::Surface { kind, .. } => *kind,
+            Terrain::Plane { gradient } if *gradient == [0.0, 0.0] => TerrainKind::Plane,
+            Terrain::Plane { .. } => TerrainKind::Slope,
         }
     }
 
@@ -198,7 +207,7 @@ impl Terrain {
     pub fn control_heights_m(&self) -> Option<[[f64; CONTROL_POINT_COUNT]; 4]> {
         match self {
             Terrain::Tracks(splines) => Some(splines.clone().map(|s| s.values)),
-            Terrain::Surface { .. } => None,
+            Terrain::Surface { .. } | Terrain::Plane { .. } => None,
         }
     }
 
@@ -213,7 +222,7 @@ impl Terrain {
     ) -> (f64, [f64; 2]) {
         match self {
             Terrain::Tracks(splines) => (splines[finger.index()].value(frame), [0.0, 0.0]),
-            Terrain::Surface { kind, frame } => surface_height_and_gradient(*kind, frame, xy_m),
+            _ => self.world_height_and_gradient(xy_m),
         }
     }
 
@@ -231,7 +240,19 @@ impl Terrain {
                 .iter()
                 .map(|s| s.value(frame))
                 .fold(f64::NEG_INFINITY, f64::max),
-            Terrain::Surface { kind, frame } => surface_height_and_gradient(*kind, frame, xy_m).0,
+            _ => self.world_height_and_gradient(xy_m).0,
+        }
+    }
+
+    /// Height and gradient of a world surface at `xy_m` (zero for tracks, which are no world
+    /// surface).
+    fn world_height_and_gradient(&self, xy_m: [f64; 2]) -> (f64, [f64; 2]) {
+        match self {
+            Terrain::Tracks(_) => (0.0, [0.0, 0.0]),
+            Terrain::Surface { kind, frame } => surface_height_and_gradient(*kind, frame, xy_m),
+            Terrain::Plane { gradient } => {
+                (gradient[0] * xy_m[0] + gradient[1] * xy_m[1], *gradient)
+            }
         }
     }
 }
@@ -248,7 +269,7 @@ impl Terrain {
     pub(crate) fn at_frame(&self, frame: f64) -> Ground<'_> {
         let track_heights_m = match self {
             Terrain::Tracks(splines) => std::array::from_fn(|f| splines[f].value(frame)),
-            Terrain::Surface { .. } => [0.0; 4],
+            Terrain::Surface { .. } | Terrain::Plane { .. } => [0.0; 4],
         };
         Ground {
             terrain: self,
@@ -262,7 +283,7 @@ impl Ground<'_> {
     pub(crate) fn height_and_gradient(&self, finger: Finger, xy_m: [f64; 2]) -> (f64, [f64; 2]) {
         match self.terrain {
             Terrain::Tracks(_) => (self.track_heights_m[finger.index()], [0.0, 0.0]),
-            Terrain::Surface { kind, frame } => surface_height_and_gradient(*kind, frame, xy_m),
+            _ => self.terrain.world_height_and_gradient(xy_m),
         }
     }
 
@@ -279,7 +300,7 @@ impl Ground<'_> {
                 .iter()
                 .copied()
                 .fold(f64::NEG_INFINITY, f64::max),
-            Terrain::Surface { kind, frame } => surface_height_and_gradient(*kind, frame, xy_m).0,
+            _ => self.terrain.world_height_and_gradient(xy_m).0,
         }
     }
 }
@@ -361,6 +382,26 @@ mod tests {
         // A straight line is reproduced exactly.
         let line = CubicSpline::natural(25.0, [0.0, 1.0, 2.0, 3.0, 4.0]);
         assert!((line.value(37.0) - 37.0 / 25.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_known_plane_is_the_world_plane_for_every_finger_and_the_palm() {
+        let tilt = 9.0_f64.to_radians().tan();
+        let slope = Terrain::Plane {
+            gradient: [tilt, 0.0],
+        };
+        assert_eq!(slope.kind(), TerrainKind::Slope);
+        assert_eq!(
+            Terrain::Plane { gradient: [0.0; 2] }.kind(),
+            TerrainKind::Plane
+        );
+        for finger in Finger::ALL {
+            let (height, gradient) = slope.height_and_gradient(finger, 40.0, [0.05, -0.3]);
+            assert!((height - 0.05 * tilt).abs() < 1e-15);
+            assert_eq!(gradient, [tilt, 0.0]);
+        }
+        assert!((slope.at_frame(10.0).palm_height_m([-0.02, 0.1]) + 0.02 * tilt).abs() < 1e-15);
+        assert_eq!(slope.control_heights_m(), None);
     }
 
     #[test]

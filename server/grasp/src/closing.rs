@@ -179,6 +179,48 @@ impl ClosingMotion for ForceTracking {
     }
 }
 
+/// Force tracking under another motion's wrist: the paper's force-tracking baseline, which
+/// follows PP-Tac's wrist trajectory (R and p_wrist from the policy) while every fingertip is
+/// under tactile depth control. The wrist motion runs as it would alone, on the same live
+/// state, and only its wrist target is kept; the joint goals are [`ForceTracking`]'s, which
+/// servo the domes in the world frame from the measured wrist pose, so they follow the wrist
+/// wherever it goes.
+pub struct ForceTrackingUnderWrist {
+    name: &'static str,
+    wrist: Box<dyn ClosingMotion>,
+    fingers: ForceTracking,
+}
+
+impl ForceTrackingUnderWrist {
+    /// `fingers` under the wrist of `wrist`, named `name` in trial records.
+    pub fn new(name: &'static str, wrist: Box<dyn ClosingMotion>, fingers: ForceTracking) -> Self {
+        Self {
+            name,
+            wrist,
+            fingers,
+        }
+    }
+}
+
+impl ClosingMotion for ForceTrackingUnderWrist {
+    fn name(&self) -> &'static str {
+        self.name
+    }
+
+    fn start(&mut self, start: &ClosingStart) -> Result<(), String> {
+        self.wrist.start(start)?;
+        self.fingers.start(start)
+    }
+
+    fn tick(&mut self, input: &ClosingInput<'_>, command: &mut GraspCommand) -> Result<(), String> {
+        let mut wrist_command = command.clone();
+        self.wrist.tick(input, &mut wrist_command)?;
+        self.fingers.tick(input, command)?;
+        command.world_from_wrist = wrist_command.world_from_wrist;
+        Ok(())
+    }
+}
+
 /// `J^T (J J^T + lambda^2 I)^-1 step` for a 3 x 4 Jacobian given by its columns.
 pub(crate) fn damped_least_squares(
     columns: &[Vector3<f64>; 4],
@@ -339,12 +381,13 @@ pub struct OpenLoopReplay {
 }
 
 impl OpenLoopReplay {
-    /// Synthesises the nominal pinch from the present pose on the flat table (z = 0) with
-    /// the given target depth, using the synthesiser's solver.
+    /// Synthesises the nominal pinch from the present pose on `terrain` (the known terrain:
+    /// the flat table, or a slope as [`pptac_synth::Terrain::Plane`]) with the given target
+    /// depth, using the synthesiser's solver.
     pub fn synthesise(
         kinematics: &HandKinematics,
-        q_rad: &JointVector,
-        world_from_wrist: &Isometry3<f64>,
+        (q_rad, world_from_wrist): (&JointVector, &Isometry3<f64>),
+        terrain: &pptac_synth::Terrain,
         target_depth_mm: f64,
         slide_m: f64,
     ) -> Self {
@@ -354,7 +397,7 @@ impl OpenLoopReplay {
         let frames = pptac_synth::synthesize(
             kinematics,
             &motion,
-            &pptac_synth::Terrain::flat(),
+            terrain,
             &pptac_synth::LossWeights::default(),
             &pptac_synth::SolverOptions::default(),
         );
@@ -475,6 +518,133 @@ mod tests {
         assert_eq!(requests_in_one_second(1), 20);
         assert_eq!(requests_in_one_second(2), 10);
         assert_eq!(requests_in_one_second(5), 4);
+    }
+
+    /// Commands a fixed wrist pose and joint goals of its own.
+    struct FixedWrist(Isometry3<f64>);
+
+    impl ClosingMotion for FixedWrist {
+        fn name(&self) -> &'static str {
+            "fixed_wrist"
+        }
+
+        fn start(&mut self, _start: &ClosingStart) -> Result<(), String> {
+            Ok(())
+        }
+
+        fn tick(
+            &mut self,
+            _input: &ClosingInput<'_>,
+            command: &mut GraspCommand,
+        ) -> Result<(), String> {
+            command.world_from_wrist = self.0;
+            command.joint_goal_rad = [1.0; pptac_devices::JOINT_COUNT];
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn force_tracking_under_a_wrist_takes_the_wrist_from_it_and_the_fingers_from_force_tracking() {
+        let kinematics = Arc::new(HandKinematics::pptac().unwrap());
+        let q = pptac_synth::PinchMotion::nominal(&kinematics).initial_q_rad;
+        let wrist = Isometry3::translation(0.3, 0.1, 0.12);
+        let moved_wrist = Isometry3::new(Vector3::new(0.3, 0.1, 0.11), Vector3::new(0.0, 0.1, 0.0));
+        let start = ClosingStart {
+            time_s: 0.0,
+            q_rad: q,
+            world_from_wrist: wrist,
+        };
+        let mut alone = ForceTracking::new(kinematics.clone(), 0.025, 5.0);
+        let mut under = ForceTrackingUnderWrist::new(
+            "under",
+            Box::new(FixedWrist(moved_wrist)),
+            ForceTracking::new(kinematics, 0.025, 5.0),
+        );
+        alone.start(&start).unwrap();
+        under.start(&start).unwrap();
+        let history = LiveStateHistory::new();
+        let initial = GraspCommand {
+            joint_goal_rad: q,
+            world_from_wrist: wrist,
+        };
+        let (mut from_alone, mut from_under) = (initial.clone(), initial);
+        let input = ClosingInput {
+            time_s: 0.5,
+            elapsed_s: 0.5,
+            q_rad: &q,
+            world_from_wrist: &wrist,
+            deformation_depth_mm: [0.5, 1.0, 1.5, 2.0],
+            contact: [true; 4],
+            target_depth_mm: 1.5,
+            history: &history,
+        };
+        alone.tick(&input, &mut from_alone).unwrap();
+        under.tick(&input, &mut from_under).unwrap();
+        assert_eq!(from_under.world_from_wrist, moved_wrist);
+        assert_eq!(from_under.joint_goal_rad, from_alone.joint_goal_rad);
+        assert_ne!(
+            from_under.joint_goal_rad, q,
+            "force tracking moved the fingers"
+        );
+        assert_eq!(under.name(), "under");
+    }
+
+    /// Each dome's lowest point above `terrain` at its x, y over the frames of a replay, m.
+    fn dome_clearances_m(replay: &OpenLoopReplay, terrain: &pptac_synth::Terrain) -> Vec<[f64; 4]> {
+        let kinematics = HandKinematics::pptac().unwrap();
+        let mut pose = HandPose::default();
+        replay
+            .frames
+            .iter()
+            .map(|(q, wrist)| {
+                kinematics.forward(wrist, q, &mut pose);
+                Finger::ALL.map(|finger| {
+                    let centre = pose.dome_centre_world_m[finger.index()];
+                    centre.z
+                        - kinematics.dome_radius_m(finger)
+                        - terrain.height_m(finger, 0.0, [centre.x, centre.y])
+                })
+            })
+            .collect()
+    }
+
+    #[test]
+    fn open_loop_planned_on_a_known_slope_keeps_every_dome_on_it() {
+        let kinematics = HandKinematics::pptac().unwrap();
+        let nominal = pptac_synth::PinchMotion::nominal(&kinematics);
+        let wrist = nominal.initial_world_from_wrist();
+        let start = (&nominal.initial_q_rad, &wrist);
+        let slope = pptac_synth::Terrain::Plane {
+            gradient: [10.0_f64.to_radians().tan(), 0.0],
+        };
+        let on_slope = OpenLoopReplay::synthesise(&kinematics, start, &slope, 1.5, 0.025);
+        let on_table = OpenLoopReplay::synthesise(
+            &kinematics,
+            start,
+            &pptac_synth::Terrain::flat(),
+            1.5,
+            0.025,
+        );
+        let spread = |clearances: &[f64; 4]| {
+            let (low, high) = clearances
+                .iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), c| {
+                    (l.min(*c), h.max(*c))
+                });
+            high - low
+        };
+        // Planned on the slope, the domes keep one clearance above it all along the motion;
+        // planned on the table, they keep it above the table and miss the slope by the rise
+        // between thumb and fingers.
+        for (frame, clearances) in dome_clearances_m(&on_slope, &slope).iter().enumerate() {
+            assert!(spread(clearances) < 0.0015, "frame {frame}: {clearances:?}");
+        }
+        let table_on_slope = dome_clearances_m(&on_table, &slope);
+        assert!(
+            spread(&table_on_slope[0]) > 0.005,
+            "{:?}",
+            table_on_slope[0]
+        );
     }
 
     #[test]

@@ -30,8 +30,8 @@ mod sim_trial;
 mod types;
 
 pub use closing::{
-    ClosingInput, ClosingMotion, ClosingStart, ForceTracking, MotionPredictor, OpenLoopReplay,
-    PolicyClosing, PredictedMotion,
+    ClosingInput, ClosingMotion, ClosingStart, ForceTracking, ForceTrackingUnderWrist,
+    MotionPredictor, OpenLoopReplay, PolicyClosing, PredictedMotion,
 };
 pub use contact::{contact_point_world_m, rotate_about_point, rotation_direction};
 pub use controller::GraspController;

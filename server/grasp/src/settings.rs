@@ -9,15 +9,29 @@ pub enum GraspMode {
     /// The same policy trained without disturbances (the paper's "non-disturbance" baseline).
     PolicyNoDisturbance,
     /// Model-based force tracking: the nominal pinch path with fingertip compliance from
-    /// tactile feedback alone (depth error moves each dome along the surface normal).
+    /// tactile feedback alone (depth error moves each dome along the surface normal); the
+    /// wrist stays where contact left it.
     ForceTracking,
-    /// Open-loop replay of a motion synthesised for the known (flat) table, no feedback.
+    /// The paper's force-tracking baseline: the fingertips as in [`GraspMode::ForceTracking`],
+    /// the wrist following PP-Tac's trajectory (R and p_wrist from the policy, run alongside).
+    ForceTrackingPolicyWrist,
+    /// Open-loop replay of a motion synthesised for the known terrain (the table, or a slope
+    /// of known angle), no feedback.
     OpenLoop,
 }
 
 impl GraspMode {
     /// Every mode, in the order of the experiment tables.
-    pub const ALL: [GraspMode; 4] = [
+    pub const ALL: [GraspMode; 5] = [
+        GraspMode::Policy,
+        GraspMode::PolicyNoDisturbance,
+        GraspMode::ForceTracking,
+        GraspMode::ForceTrackingPolicyWrist,
+        GraspMode::OpenLoop,
+    ];
+
+    /// The controllers of the default experiment protocol.
+    pub const PROTOCOL: [GraspMode; 4] = [
         GraspMode::Policy,
         GraspMode::PolicyNoDisturbance,
         GraspMode::ForceTracking,
@@ -30,6 +44,7 @@ impl GraspMode {
             GraspMode::Policy => "policy",
             GraspMode::PolicyNoDisturbance => "policy_no_disturbance",
             GraspMode::ForceTracking => "force_tracking",
+            GraspMode::ForceTrackingPolicyWrist => "force_tracking_policy_wrist",
             GraspMode::OpenLoop => "open_loop",
         }
     }

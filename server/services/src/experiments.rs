@@ -34,7 +34,7 @@ use utoipa::ToSchema;
 use crate::error::{ServiceError, ServiceResult};
 use crate::store::RecordStore;
 use crate::trials::{
-    PolicyInference, SIM_SUCCESS_LIFT_M, TrialModels, build_controller, trial_settings,
+    PolicyInference, SIM_SUCCESS_LIFT_M, TrialModels, TrialStart, build_controller, trial_settings,
 };
 
 pub use shards::{SHARD_FORMAT, ShardRecord, SliceCounts, merge_shards, run_shard};
@@ -46,7 +46,8 @@ pub struct ExperimentRequest {
     /// `materials_terrains` (default) or `layers`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub protocol: Option<ExperimentProtocol>,
-    /// Controllers to compare (default: all four).
+    /// Controllers to compare (default: the protocol's four, `GraspMode::PROTOCOL`; also
+    /// `force_tracking_policy_wrist`).
     #[schema(value_type = Option<Vec<String>>)]
     #[serde(skip_serializing_if = "Option::is_none")]
     pub controllers: Option<Vec<GraspMode>>,
@@ -266,7 +267,7 @@ fn plan(request: &ExperimentRequest) -> ServiceResult<(ExperimentProtocol, Vec<P
     let controllers = request
         .controllers
         .clone()
-        .unwrap_or_else(|| GraspMode::ALL.to_vec());
+        .unwrap_or_else(|| GraspMode::PROTOCOL.to_vec());
     bounded("controllers", &controllers, GraspMode::ALL.len())?;
     let trials = request.trials_per_cell.unwrap_or(20);
     if trials == 0 || trials > MAX_TRIALS_PER_CELL {
@@ -784,7 +785,11 @@ fn run_trial(
         settings.clone(),
         models.kinematics.clone(),
         &models.policies,
-        (&q, &wrist),
+        TrialStart {
+            q_rad: &q,
+            world_from_wrist: &wrist,
+            terrain: Some(&scene.terrain),
+        },
         seed,
         PolicyInference::Inline,
     )?;

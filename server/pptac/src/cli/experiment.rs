@@ -25,7 +25,8 @@ pub struct ExperimentArgs {
     /// `materials_terrains` or `layers`.
     #[arg(long)]
     pub protocol: Option<String>,
-    /// Controllers, comma-separated (`policy,policy_no_disturbance,force_tracking,open_loop`).
+    /// Controllers, comma-separated (default `policy,policy_no_disturbance,force_tracking,open_loop`;
+    /// also `force_tracking_policy_wrist`).
     #[arg(long, value_delimiter = ',')]
     pub controllers: Option<Vec<String>>,
     /// Materials, comma-separated (`paper,plastic_bag,cloth,kraft_paper`).

@@ -18,7 +18,9 @@ use pptac_sim::Scene;
 use serde::Serialize;
 use utoipa::ToSchema;
 
-pub use controllers::{build_controller, training_wrist_xy_m, trial_settings};
+pub use controllers::{
+    TrialStart, build_controller, known_terrain, training_wrist_xy_m, trial_settings,
+};
 pub use policy::{InlinePredictor, PolicyInference, PolicyModels, PolicyPredictor};
 pub use record::{GraspRequest, SIM_SUCCESS_LIFT_M, TrialRecord, phase_timings, sim_outcome};
 
@@ -237,7 +239,11 @@ impl Services {
             settings.clone(),
             self.models.kinematics.clone(),
             &self.models.policies,
-            (&q, &wrist),
+            TrialStart {
+                q_rad: &q,
+                world_from_wrist: &wrist,
+                terrain: scene.as_ref().map(|scene| &scene.terrain),
+            },
             seed,
             PolicyInference::Worker,
         )?;

@@ -42,7 +42,8 @@ impl PolicyModels {
         mode: GraspMode,
     ) -> Option<&Result<Arc<Mutex<PolicyRunner>>, String>> {
         match mode {
-            GraspMode::Policy => Some(&self.default),
+            // The force-tracking baseline takes PP-Tac's wrist from the policy.
+            GraspMode::Policy | GraspMode::ForceTrackingPolicyWrist => Some(&self.default),
             GraspMode::PolicyNoDisturbance => Some(&self.no_disturbance),
             _ => None,
         }

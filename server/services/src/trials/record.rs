@@ -10,7 +10,8 @@ use utoipa::ToSchema;
 #[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct GraspRequest {
-    /// `policy` (default), `policy_no_disturbance`, `force_tracking` or `open_loop`.
+    /// `policy` (default), `policy_no_disturbance`, `force_tracking`,
+    /// `force_tracking_policy_wrist` or `open_loop`.
     #[serde(default = "default_mode")]
     #[schema(value_type = String)]
     pub controller: GraspMode,
