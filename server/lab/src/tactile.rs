@@ -110,19 +110,16 @@ impl TactilePipeline {
     }
 
     fn with_outputs(model: Option<SensorModel>, depth_only: bool) -> Self {
-        let mut pipeline = Self {
-            model: None,
-            buffers: None,
+        Self {
+            buffers: model
+                .as_ref()
+                .map(|model| new_buffers(&model.reconstructor, depth_only)),
+            model,
             last_error: None,
             reference_version: 0,
             last: None,
             depth_only,
-        };
-        if let Some(model) = &model {
-            pipeline.buffers = Some(new_buffers(&model.reconstructor, depth_only));
         }
-        pipeline.model = model;
-        pipeline
     }
 
     /// Switches to another model at the next frame (no restart).
@@ -140,10 +137,8 @@ impl TactilePipeline {
             model.reconstructor.set_reference(pixels)?;
             model.take_reference_from_next_frame = false;
             self.reference_version += 1;
-            self.last = None;
-        }
-        if let Some(model) = &self.model {
             self.buffers = Some(new_buffers(&model.reconstructor, self.depth_only));
+            self.last = None;
         }
         Ok(())
     }
@@ -222,7 +217,6 @@ impl TactilePipeline {
             };
         }
         self.last = None;
-        let depth_only = self.depth_only;
         let (Some(model), Some(buffers)) = (self.model.as_mut(), self.buffers.as_mut()) else {
             return estimate;
         };
@@ -234,7 +228,7 @@ impl TactilePipeline {
             model.take_reference_from_next_frame = false;
             self.reference_version += 1;
             // Buffers keep the masks of the reference they were made with.
-            *buffers = new_buffers(&model.reconstructor, depth_only);
+            *buffers = new_buffers(&model.reconstructor, self.depth_only);
         }
         match model.reconstructor.reconstruct_into(&frame.pixels, buffers) {
             Ok(summary) => {
