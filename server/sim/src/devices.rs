@@ -588,11 +588,23 @@ fn terrain_field(
     // its far side can be.
     let fold = world.fold_half_space_sensor_mm(sensor, &world_from_sensor);
     let rotation = world_from_sensor.rotation.to_rotation_matrix();
-    let z_row = rotation.matrix().row(2).transpose() * 1e-3;
+    let row = |axis: usize| rotation.matrix().row(axis).transpose() * 1e-3;
+    let (x_row, y_row, z_row) = (row(0), row(1), row(2));
+    let sheet_m = world.sheet().thickness_m();
+    let contact_frame = world.contact_frame();
     // Whether any point within `radius_mm` of `point` may touch: below the highest surface
-    // near the dome, or across the fold's plane (a single point: radius 0).
+    // near the dome and below the highest surface near the point itself, or across the
+    // fold's plane (a single point: radius 0).
     let may_press = |point: &Point3<f64>, radius_mm: f64| {
-        let above_surface = z_row.dot(&point.coords) + centre.z - radius_mm * 1e-3 > highest_m;
+        let radius_m = radius_mm * 1e-3;
+        let lowest_m = z_row.dot(&point.coords) + centre.z - radius_m;
+        let above_surface = lowest_m > highest_m
+            || lowest_m
+                > world.terrain().max_height_near_m(
+                    x_row.dot(&point.coords) + centre.x,
+                    y_row.dot(&point.coords) + centre.y,
+                    radius_m,
+                ) + sheet_m;
         let clear_of_fold = fold.as_ref().is_none_or(|(row, offset_mm)| {
             row.dot(&point.coords) + offset_mm + radius_mm * row.norm() <= 0.0
         });
@@ -602,15 +614,12 @@ fn terrain_field(
         if !may_press(point, 0.0) {
             return 0.0;
         }
-        let depth_mm = world.contact_indentation_mm(sensor, &world_from_sensor, point);
+        let world_point = world_from_sensor * Point3::from(point.coords * 1e-3);
+        let contact = world.contact_at(&contact_frame, sensor, &world_point);
+        let depth_mm = contact.indentation_mm;
         match relief {
-            Some((texture, slip)) if depth_mm > 0.0 => {
-                let world_point = world_from_sensor * Point3::from(point.coords * 1e-3);
-                if world.sheet_covers(world_point.x, world_point.y) {
-                    texture.textured_indentation_mm(depth_mm, point, slip)
-                } else {
-                    depth_mm
-                }
+            Some((texture, slip)) if depth_mm > 0.0 && contact.on_sheet => {
+                texture.textured_indentation_mm(depth_mm, point, slip)
             }
             _ => depth_mm,
         }

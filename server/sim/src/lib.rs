@@ -40,7 +40,7 @@ pub use sheet::{
 pub use stamps::{HeightMap, Stamp};
 pub use terrain::{BOOK_HEIGHT_M, Terrain, TerrainSpec};
 pub use world::{
-    ActuationErrors, ActuationSpread, DomeContact, DomeSamples, HOME_CLEARANCE_M, Indenter,
-    MAX_INDENTATION_MM, MotorModel, PERCEPTION_LAYER_MM, PHYSICS_STEP_NS, READY_POSE_RAD,
-    SimErrors, SimWorld, home_wrist_pose,
+    ActuationErrors, ActuationSpread, ContactFrame, DomeContact, DomeSamples, HOME_CLEARANCE_M,
+    Indenter, MAX_INDENTATION_MM, MotorModel, PERCEPTION_LAYER_MM, PHYSICS_STEP_NS, PointContact,
+    READY_POSE_RAD, SimErrors, SimWorld, home_wrist_pose,
 };

@@ -28,6 +28,18 @@ pub const EXPOSURE_S: f64 = 0.006;
 const TILE_MM: f64 = 51.2;
 /// Relief samples per tile side (0.2 mm apart).
 const TILE_SAMPLES: usize = 256;
+const _: () = assert!(TILE_SAMPLES.is_power_of_two());
+
+/// `value.floor()` for the sheet coordinates the relief is sampled at (|value| < 2^52),
+/// without the library call the baseline x86-64 target makes of it.
+fn floor(value: f64) -> f64 {
+    let truncated = value as i64 as f64;
+    if truncated > value {
+        truncated - 1.0
+    } else {
+        truncated
+    }
+}
 
 /// Slip state of the sheet under one fingertip.
 #[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -177,9 +189,10 @@ impl SheetTexture {
     pub fn relief_mm(&self, sheet_mm: [f64; 2]) -> f64 {
         let scale = TILE_SAMPLES as f64 / TILE_MM;
         let (x, y) = (sheet_mm[0] * scale, sheet_mm[1] * scale);
-        let (x0, y0) = (x.floor(), y.floor());
+        let (x0, y0) = (floor(x), floor(y));
         let (fx, fy) = ((x - x0) as f32, (y - y0) as f32);
-        let wrap = |value: f64| (value as i64).rem_euclid(TILE_SAMPLES as i64) as usize;
+        // The tile's side is a power of two: the euclidean remainder is the low bits.
+        let wrap = |value: f64| (value as i64 & (TILE_SAMPLES as i64 - 1)) as usize;
         let (c0, r0) = (wrap(x0), wrap(y0));
         let (c1, r1) = ((c0 + 1) % TILE_SAMPLES, (r0 + 1) % TILE_SAMPLES);
         let at = |row: usize, column: usize| self.tile_mm[row * TILE_SAMPLES + column];

@@ -33,17 +33,22 @@ pub fn downsample(
     let x0 = width.saturating_sub(out_width * factor_x) / 2;
     let y0 = height.saturating_sub(out_height * factor_y) / 2;
     let area = (factor_x * factor_y) as u32;
-    let mut sums = vec![0u32; out_width];
+    // Column sums of a block row first (a loop the compiler vectorises), then the blocks'.
+    let line_width = out_width * factor_x;
+    let mut columns = vec![0u32; line_width];
     for out_row in 0..out_height {
-        sums.iter_mut().for_each(|sum| *sum = 0);
+        columns.iter_mut().for_each(|sum| *sum = 0);
         for row in 0..factor_y {
             let start = (y0 + out_row * factor_y + row) * width + x0;
-            let line = &frame[start..start + out_width * factor_x];
-            for (sum, block) in sums.iter_mut().zip(line.chunks_exact(factor_x)) {
-                *sum += block.iter().map(|&v| u32::from(v)).sum::<u32>();
+            let line = &frame[start..start + line_width];
+            for (sum, &value) in columns.iter_mut().zip(line) {
+                *sum += u32::from(value);
             }
         }
-        out.extend(sums.iter().map(|&sum| ((sum + area / 2) / area) as u8));
+        out.extend(columns.chunks_exact(factor_x).map(|block| {
+            let sum: u32 = block.iter().sum();
+            ((sum + area / 2) / area) as u8
+        }));
     }
 }
 

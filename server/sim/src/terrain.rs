@@ -10,6 +10,12 @@ pub const SPLINE_SPACING_M: f64 = 0.05;
 /// Highest control point of the random terrain, metres (the paper: heights in [0, 3] cm).
 pub const SPLINE_MAX_HEIGHT_M: f64 = 0.03;
 const SPLINE_POINTS_PER_SIDE: usize = 13;
+/// Sub-cells per spline cell side in the table of height bounds (5 mm sub-cells).
+const BOUND_SUBCELLS_PER_CELL: usize = 10;
+/// Sub-cells per side of the whole spline terrain's table of height bounds.
+const BOUND_SUBCELLS_PER_SIDE: usize = (SPLINE_POINTS_PER_SIDE - 1) * BOUND_SUBCELLS_PER_CELL;
+/// Margin added to each sub-cell's bound against rounding, metres (a nanometre).
+const BOUND_MARGIN_M: f64 = 1e-9;
 
 /// What a terrain is, as chosen in `lab.toml` and through the API.
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -82,6 +88,9 @@ pub struct Terrain {
     /// The book edge's unit normal towards the book, world x-y (book terrains only).
     book_normal: [f64; 2],
     spline_heights_m: Vec<f64>,
+    /// Upper bound of the spline's height over each 5 mm sub-cell, metres, row-major in
+    /// (y, x) (spline terrains only).
+    spline_bounds_m: Vec<f64>,
 }
 
 impl Terrain {
@@ -107,11 +116,17 @@ impl Terrain {
             }
             _ => [1.0, 0.0],
         };
+        let spline_bounds_m = if spline_heights_m.is_empty() {
+            Vec::new()
+        } else {
+            spline_height_bounds_m(&spline_heights_m)
+        };
         Self {
             spec,
             slope,
             book_normal,
             spline_heights_m,
+            spline_bounds_m,
         }
     }
 
@@ -137,8 +152,19 @@ impl Terrain {
     }
 
     /// The highest point of the terrain within `radius_m` of world (x, y), metres (or higher).
-    /// Used to skip contact work for fingertips that are clearly in the air.
+    /// Used to skip contact work for points that are clearly in the air: on a spline terrain
+    /// the bound of the 5 mm sub-cells the square about (x, y) overlaps.
     pub fn max_height_near_m(&self, x_m: f64, y_m: f64, radius_m: f64) -> f64 {
+        match self.spec {
+            TerrainSpec::Spline { .. } => self.spline_bound_near_m(x_m, y_m, radius_m),
+            _ => self.ceiling_near_m(x_m, y_m, radius_m),
+        }
+    }
+
+    /// A bound of the terrain's height within `radius_m` of world (x, y) that does not depend
+    /// on a spline's drawn control points, metres: where the hand starts, so that every trial
+    /// on a spline terrain starts at the same height whatever the draw.
+    pub fn ceiling_near_m(&self, x_m: f64, y_m: f64, radius_m: f64) -> f64 {
         match self.spec {
             TerrainSpec::Plane => 0.0,
             TerrainSpec::Slope { .. } => (x_m + radius_m) * self.slope.max(0.0),
@@ -152,6 +178,29 @@ impl Terrain {
             // Catmull-Rom overshoots its control points by at most a quarter of the span.
             TerrainSpec::Spline { .. } => SPLINE_MAX_HEIGHT_M * 1.25,
         }
+    }
+
+    /// The largest sub-cell bound over the square of half-side `radius_m` about (x, y),
+    /// metres. Outside the control grid the spline holds its edge values (its coordinates
+    /// clamp), so the square is clamped to the grid as well.
+    fn spline_bound_near_m(&self, x_m: f64, y_m: f64, radius_m: f64) -> f64 {
+        let subcells = |centre_m: f64| {
+            let grid = |at_m: f64| {
+                let half = (SPLINE_POINTS_PER_SIDE - 1) as f64 * 0.5;
+                let cells = ((at_m / SPLINE_SPACING_M + half) * BOUND_SUBCELLS_PER_CELL as f64)
+                    .clamp(0.0, (BOUND_SUBCELLS_PER_SIDE - 1) as f64);
+                cells as usize
+            };
+            grid(centre_m - radius_m)..=grid(centre_m + radius_m)
+        };
+        let columns = subcells(x_m);
+        subcells(y_m)
+            .flat_map(|row| {
+                let start = row * BOUND_SUBCELLS_PER_SIDE;
+                &self.spline_bounds_m[start + columns.start()..=start + columns.end()]
+            })
+            .copied()
+            .fold(f64::NEG_INFINITY, f64::max)
     }
 
     /// Signed distance of world (x, y) past the book's near edge towards the book, metres.
@@ -168,14 +217,15 @@ impl Terrain {
         let (iy, ty) = split_cell(gy);
         let wx = catmull_rom_weights(tx);
         let wy = catmull_rom_weights(ty);
+        let around = |cell: usize| -> [usize; 4] {
+            std::array::from_fn(|k| clamp_index(cell as isize + k as isize - 1))
+        };
+        let (columns, rows) = (around(ix), around(iy));
         let mut height = 0.0;
-        for (row, weight_y) in wy.iter().enumerate() {
-            let y_index = clamp_index(iy as isize + row as isize - 1);
-            for (column, weight_x) in wx.iter().enumerate() {
-                let x_index = clamp_index(ix as isize + column as isize - 1);
-                height += weight_x
-                    * weight_y
-                    * self.spline_heights_m[y_index * SPLINE_POINTS_PER_SIDE + x_index];
+        for (y_index, weight_y) in rows.iter().zip(&wy) {
+            let row = &self.spline_heights_m[y_index * SPLINE_POINTS_PER_SIDE..];
+            for (&x_index, weight_x) in columns.iter().zip(&wx) {
+                height += weight_x * weight_y * row[x_index];
             }
         }
         height
@@ -183,12 +233,82 @@ impl Terrain {
 }
 
 fn split_cell(grid_coordinate: f64) -> (usize, f64) {
-    let cell = (grid_coordinate.floor() as usize).min(SPLINE_POINTS_PER_SIDE - 2);
+    // The coordinate is clamped to >= 0, where truncation is the floor (and needs no call).
+    let cell = (grid_coordinate as usize).min(SPLINE_POINTS_PER_SIDE - 2);
     (cell, grid_coordinate - cell as f64)
 }
 
 fn clamp_index(index: isize) -> usize {
     index.clamp(0, SPLINE_POINTS_PER_SIDE as isize - 1) as usize
+}
+
+/// Power-basis coefficients of the four Catmull-Rom weights: weight k is
+/// `sum_a CATMULL_ROM_POWER[k][a] t^a` (the same polynomials as [`catmull_rom_weights`]).
+const CATMULL_ROM_POWER: [[f64; 4]; 4] = [
+    [0.0, -0.5, 1.0, -0.5],
+    [1.0, 0.0, -2.5, 1.5],
+    [0.0, 0.5, 2.0, -1.5],
+    [0.0, 0.0, -0.5, 0.5],
+];
+
+/// Bernstein coefficients over t in [t0, t1] of each Catmull-Rom weight: `[j][k]` is the
+/// j-th coefficient of weight k. A cubic's j-th coefficient on [t0, t1] is its blossom at
+/// (t0 three minus j times, t1 j times).
+fn catmull_rom_bernstein(t0: f64, t1: f64) -> [[f64; 4]; 4] {
+    std::array::from_fn(|j| {
+        let arguments: [f64; 3] = std::array::from_fn(|i| if i < j { t1 } else { t0 });
+        let [u1, u2, u3] = arguments;
+        let symmetric = [
+            1.0,
+            (u1 + u2 + u3) / 3.0,
+            (u1 * u2 + u1 * u3 + u2 * u3) / 3.0,
+            u1 * u2 * u3,
+        ];
+        std::array::from_fn(|k| (0..4).map(|a| CATMULL_ROM_POWER[k][a] * symmetric[a]).sum())
+    })
+}
+
+/// An upper bound of the spline's height over each sub-cell: the largest of the bicubic
+/// patch's Bernstein coefficients there (a Bernstein polynomial lies within the hull of its
+/// coefficients), plus [`BOUND_MARGIN_M`].
+fn spline_height_bounds_m(heights_m: &[f64]) -> Vec<f64> {
+    let step = 1.0 / BOUND_SUBCELLS_PER_CELL as f64;
+    let pieces: Vec<[[f64; 4]; 4]> = (0..BOUND_SUBCELLS_PER_CELL)
+        .map(|i| catmull_rom_bernstein(i as f64 * step, (i + 1) as f64 * step))
+        .collect();
+    let mut bounds = vec![0.0; BOUND_SUBCELLS_PER_SIDE * BOUND_SUBCELLS_PER_SIDE];
+    for cell_y in 0..SPLINE_POINTS_PER_SIDE - 1 {
+        for cell_x in 0..SPLINE_POINTS_PER_SIDE - 1 {
+            let control: [[f64; 4]; 4] = std::array::from_fn(|row| {
+                let y = clamp_index(cell_y as isize + row as isize - 1);
+                std::array::from_fn(|column| {
+                    let x = clamp_index(cell_x as isize + column as isize - 1);
+                    heights_m[y * SPLINE_POINTS_PER_SIDE + x]
+                })
+            });
+            for (sub_y, by) in pieces.iter().enumerate() {
+                // Rows of the patch's coefficients: by * control, one per Bernstein index in y.
+                let rows: [[f64; 4]; 4] = std::array::from_fn(|j| {
+                    std::array::from_fn(|column| {
+                        (0..4).map(|r| by[j][r] * control[r][column]).sum()
+                    })
+                });
+                for (sub_x, bx) in pieces.iter().enumerate() {
+                    let mut highest = f64::NEG_INFINITY;
+                    for row in &rows {
+                        for bx_i in bx {
+                            let coefficient: f64 = (0..4).map(|c| bx_i[c] * row[c]).sum();
+                            highest = highest.max(coefficient);
+                        }
+                    }
+                    let y = cell_y * BOUND_SUBCELLS_PER_CELL + sub_y;
+                    let x = cell_x * BOUND_SUBCELLS_PER_CELL + sub_x;
+                    bounds[y * BOUND_SUBCELLS_PER_SIDE + x] = highest + BOUND_MARGIN_M;
+                }
+            }
+        }
+    }
+    bounds
 }
 
 /// Weights of the four control points around a Catmull-Rom segment at parameter t in [0, 1].
@@ -244,6 +364,45 @@ mod tests {
             assert!((-0.01..=SPLINE_MAX_HEIGHT_M * 1.25).contains(&height));
         }
         assert!(max_step < 1e-4, "terrain jumps by {max_step} m over 0.1 mm");
+    }
+
+    #[test]
+    fn spline_bounds_hold_every_height_and_stay_close_to_them() {
+        let terrain = Terrain::new(TerrainSpec::Spline { seed: 11 });
+        let mut worst_excess_m = 0.0f64;
+        let mut total_excess_m = 0.0;
+        for i in 0..300 {
+            for j in 0..300 {
+                // Past the grid's edge as well (x, y within +-0.33 m; the grid spans +-0.3).
+                let (x, y) = (-0.33 + i as f64 * 0.0022, -0.33 + j as f64 * 0.0022);
+                let height = terrain.height_m(x, y);
+                let bound = terrain.max_height_near_m(x, y, 0.0);
+                assert!(
+                    bound >= height,
+                    "({x}, {y}): bound {bound} < height {height}"
+                );
+                worst_excess_m = worst_excess_m.max(bound - height);
+                total_excess_m += bound - height;
+                let near = terrain.max_height_near_m(x - 0.004, y + 0.003, 0.006);
+                assert!(near >= height, "({x}, {y}) within 6 mm of its neighbour");
+            }
+        }
+        // Tight enough to skip the domes' points clear of the surface: the bound of a 5 mm
+        // sub-cell lies within what the spline rises across it (the loose bound is 37.5 mm
+        // everywhere).
+        let mean_excess_m = total_excess_m / 90_000.0;
+        assert!(
+            worst_excess_m < 0.006,
+            "bound exceeds the height by {worst_excess_m} m"
+        );
+        assert!(
+            mean_excess_m < 0.0015,
+            "bound exceeds the height by {mean_excess_m} m on average"
+        );
+        assert_eq!(
+            terrain.ceiling_near_m(0.0, 0.0, 0.01),
+            SPLINE_MAX_HEIGHT_M * 1.25
+        );
     }
 
     #[test]

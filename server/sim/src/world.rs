@@ -230,6 +230,21 @@ pub struct DomeSamples {
     pub radius_mm: f64,
 }
 
+/// The world's contact geometry at one instant, shared by the per-point queries of one dome.
+#[derive(Debug, Clone, Copy)]
+pub struct ContactFrame {
+    centres_m: [Point3<f64>; 4],
+}
+
+/// What presses one dome point.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PointContact {
+    /// Indentation by the sheet/terrain or the held fold, mm.
+    pub indentation_mm: f64,
+    /// Whether the sheet lies under the point.
+    pub on_sheet: bool,
+}
+
 /// The state of the simulated hand's motors.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SimHandState {
@@ -510,7 +525,7 @@ impl SimWorld {
             .iter()
             .map(|pose| {
                 let origin = pose.translation.vector;
-                self.terrain.max_height_near_m(origin.x, origin.y, reach_m)
+                self.terrain.ceiling_near_m(origin.x, origin.y, reach_m)
             })
             .fold(0.0, f64::max)
             + self.sheet.thickness_m();
@@ -549,24 +564,36 @@ impl SimWorld {
         contacts.map(|contact| contact.world_from_sensor * centre)
     }
 
-    /// Indentation of a dome point by whatever touches it: the sheet on the terrain, or the
-    /// fold held against the opposite dome, mm.
-    pub fn contact_indentation_mm(
-        &self,
-        sensor: Finger,
-        world_from_sensor: &Isometry3<f64>,
-        surface_sensor_mm: &Point3<f64>,
-    ) -> f64 {
-        let terrain = self.terrain_indentation_mm(world_from_sensor, surface_sensor_mm);
-        if !self.sheet_state.pinched {
-            return terrain;
+    /// What [`Self::contact_at`] needs of the world once per dome rather than once per
+    /// point: the domes' centres now, world, m.
+    pub fn contact_frame(&self) -> ContactFrame {
+        ContactFrame {
+            centres_m: self.dome_centres_m(&self.contacts),
         }
-        let world = world_from_sensor * Point3::from(surface_sensor_mm.coords * 1e-3);
-        let centres = self.dome_centres_m(&self.contacts);
-        terrain.max(
-            self.sheet_state
-                .fold_indentation_mm(sensor, &world, &centres, &self.sheet),
-        )
+    }
+
+    /// What presses a dome point at `world_m` (world, m): the sheet on the terrain, or the
+    /// fold held against the opposite dome; `frame` is this world's [`Self::contact_frame`].
+    pub fn contact_at(
+        &self,
+        frame: &ContactFrame,
+        sensor: Finger,
+        world_m: &Point3<f64>,
+    ) -> PointContact {
+        let (surface_m, on_sheet) = self.surface_at(world_m.x, world_m.y);
+        let mut indentation_mm = ((surface_m - world_m.z) * 1e3).max(0.0);
+        if self.sheet_state.pinched {
+            indentation_mm = indentation_mm.max(self.sheet_state.fold_indentation_mm(
+                sensor,
+                world_m,
+                &frame.centres_m,
+                &self.sheet,
+            ));
+        }
+        PointContact {
+            indentation_mm,
+            on_sheet,
+        }
     }
 
     /// Where the fold held between thumb and finger can press `sensor`'s dome, in its own
@@ -619,11 +646,16 @@ impl SimWorld {
 
     /// Height of the contact surface (terrain plus the sheet where it lies), world metres.
     pub fn surface_height_m(&self, x_m: f64, y_m: f64) -> f64 {
+        self.surface_at(x_m, y_m).0
+    }
+
+    /// Height of the contact surface at world (x, y), m, and whether the sheet lies there.
+    fn surface_at(&self, x_m: f64, y_m: f64) -> (f64, bool) {
         let terrain = self.terrain.height_m(x_m, y_m);
         if self.sheet_covers(x_m, y_m) {
-            terrain + self.sheet.thickness_m()
+            (terrain + self.sheet.thickness_m(), true)
         } else {
-            terrain
+            (terrain, false)
         }
     }
 
@@ -806,9 +838,18 @@ impl SimWorld {
             let terrain_mm = if origin.z - reach_m > highest {
                 0.0
             } else {
+                // A point above the highest surface near the dome cannot be pressed: its
+                // world height is one row of the rotation away, the surface a spline away.
+                let z_row = world_from_sensor
+                    .rotation
+                    .to_rotation_matrix()
+                    .matrix()
+                    .row(2)
+                    * 1e-3;
                 self.dome
                     .points_sensor_mm
                     .iter()
+                    .filter(|point| (z_row * point.coords)[0] + origin.z <= highest)
                     .map(|point| self.terrain_indentation_mm(&world_from_sensor, point))
                     .fold(0.0, f64::max)
             };

@@ -1,8 +1,8 @@
 //! The hand's actuation errors reach its links: an encoder offset moves the fingertip as the
 //! kinematics says, a finger pressed into the table sits off its goal by its load over the
 //! position loop's stiffness with the current that balances the load, a finger loaded past
-//! its current limit's torque stalls, and the joint torques match the kinematics' finite
-//! differences.
+//! its current limit's torque stalls, a finger driven into the terrain jams with its current
+//! at the limit, and the joint torques match the kinematics' finite differences.
 
 mod support;
 
@@ -109,6 +109,52 @@ fn a_finger_pressed_into_the_table_sits_off_its_goal_with_the_current_that_holds
         "the loaded MCP gives way: {:.4} rad",
         goal[mcp] - world.hand.position_rad[mcp]
     );
+}
+
+#[test]
+fn a_finger_driven_into_the_table_jams_with_its_current_at_the_limit() {
+    let lab = urdf_lab();
+    let mut shared = lab.world().lock();
+    let world = &mut shared.world;
+    world.set_actuation(ActuationErrors::default());
+    let goal = press_the_table(world);
+    let index = Finger::Index.index();
+    let mcp = index_joints()[1];
+    let holding_ma = world.hand.current_ma[mcp].abs();
+    // Which way the MCP must turn to drive the dome down into the table.
+    let hand = UrdfHand::pptac().unwrap();
+    let wrist = world.arm.world_from_wrist;
+    let dome_z = |q: &JointVector| hand.world_from_sensors(&wrist, q)[index].translation.z;
+    let mut flexed = world.hand.position_rad;
+    flexed[mcp] += 0.1;
+    let down = if dome_z(&flexed) < dome_z(&world.hand.position_rad) {
+        1.0
+    } else {
+        -1.0
+    };
+    let mut driven = goal;
+    driven[mcp] += down * 0.6;
+    world.set_goal_rad(&driven);
+    let start_rad = world.hand.position_rad[mcp];
+    let later = world.time().as_secs_f64() + 1.0;
+    world.advance_to(LabTime::from_secs_f64(later));
+    let moved_rad = (world.hand.position_rad[mcp] - start_rad) * down;
+    assert!(
+        moved_rad < 0.1,
+        "the MCP went {moved_rad:.3} rad of the 0.6 it was sent"
+    );
+    assert!(
+        world.contacts()[index].max_indentation_mm <= MAX_INDENTATION_MM + 0.1,
+        "the dome is {:.2} mm into the table",
+        world.contacts()[index].max_indentation_mm
+    );
+    let limit_ma = world.motor().current_limit_ma;
+    let jammed_ma = world.hand.current_ma[mcp].abs();
+    assert!(
+        jammed_ma > limit_ma - 15.0 && jammed_ma > holding_ma + 300.0,
+        "{jammed_ma:.0} mA jammed, {holding_ma:.0} mA holding, limit {limit_ma:.0} mA"
+    );
+    assert!(world.hand.velocity_rad_s[mcp].abs() < 0.01, "it stopped");
 }
 
 /// The URDF hand's poses with the trait's default, finite-difference joint torques.
