@@ -186,8 +186,7 @@ impl Terrain {
     fn spline_bound_near_m(&self, x_m: f64, y_m: f64, radius_m: f64) -> f64 {
         let subcells = |centre_m: f64| {
             let grid = |at_m: f64| {
-                let half = (SPLINE_POINTS_PER_SIDE - 1) as f64 * 0.5;
-                let cells = ((at_m / SPLINE_SPACING_M + half) * BOUND_SUBCELLS_PER_CELL as f64)
+                let cells = (grid_coordinate(at_m) * BOUND_SUBCELLS_PER_CELL as f64)
                     .clamp(0.0, (BOUND_SUBCELLS_PER_SIDE - 1) as f64);
                 cells as usize
             };
@@ -210,17 +209,14 @@ impl Terrain {
     }
 
     fn spline_height_m(&self, x_m: f64, y_m: f64) -> f64 {
-        let half = (SPLINE_POINTS_PER_SIDE - 1) as f64 * 0.5;
-        let gx = (x_m / SPLINE_SPACING_M + half).clamp(0.0, (SPLINE_POINTS_PER_SIDE - 1) as f64);
-        let gy = (y_m / SPLINE_SPACING_M + half).clamp(0.0, (SPLINE_POINTS_PER_SIDE - 1) as f64);
+        let last = (SPLINE_POINTS_PER_SIDE - 1) as f64;
+        let gx = grid_coordinate(x_m).clamp(0.0, last);
+        let gy = grid_coordinate(y_m).clamp(0.0, last);
         let (ix, tx) = split_cell(gx);
         let (iy, ty) = split_cell(gy);
         let wx = catmull_rom_weights(tx);
         let wy = catmull_rom_weights(ty);
-        let around = |cell: usize| -> [usize; 4] {
-            std::array::from_fn(|k| clamp_index(cell as isize + k as isize - 1))
-        };
-        let (columns, rows) = (around(ix), around(iy));
+        let (columns, rows) = (control_indices(ix), control_indices(iy));
         let mut height = 0.0;
         for (y_index, weight_y) in rows.iter().zip(&wy) {
             let row = &self.spline_heights_m[y_index * SPLINE_POINTS_PER_SIDE..];
@@ -230,6 +226,17 @@ impl Terrain {
         }
         height
     }
+}
+
+/// World coordinate `at_m` in control-point spacings from the grid's first point (unclamped).
+fn grid_coordinate(at_m: f64) -> f64 {
+    at_m / SPLINE_SPACING_M + (SPLINE_POINTS_PER_SIDE - 1) as f64 * 0.5
+}
+
+/// Indices of the four control points a cell's Catmull-Rom patch uses along one axis (the
+/// grid's edge points repeated past it).
+fn control_indices(cell: usize) -> [usize; 4] {
+    std::array::from_fn(|k| clamp_index(cell as isize + k as isize - 1))
 }
 
 fn split_cell(grid_coordinate: f64) -> (usize, f64) {
@@ -279,13 +286,9 @@ fn spline_height_bounds_m(heights_m: &[f64]) -> Vec<f64> {
     let mut bounds = vec![0.0; BOUND_SUBCELLS_PER_SIDE * BOUND_SUBCELLS_PER_SIDE];
     for cell_y in 0..SPLINE_POINTS_PER_SIDE - 1 {
         for cell_x in 0..SPLINE_POINTS_PER_SIDE - 1 {
-            let control: [[f64; 4]; 4] = std::array::from_fn(|row| {
-                let y = clamp_index(cell_y as isize + row as isize - 1);
-                std::array::from_fn(|column| {
-                    let x = clamp_index(cell_x as isize + column as isize - 1);
-                    heights_m[y * SPLINE_POINTS_PER_SIDE + x]
-                })
-            });
+            let (columns, rows) = (control_indices(cell_x), control_indices(cell_y));
+            let control: [[f64; 4]; 4] =
+                rows.map(|y| columns.map(|x| heights_m[y * SPLINE_POINTS_PER_SIDE + x]));
             for (sub_y, by) in pieces.iter().enumerate() {
                 // Rows of the patch's coefficients: by * control, one per Bernstein index in y.
                 let rows: [[f64; 4]; 4] = std::array::from_fn(|j| {
