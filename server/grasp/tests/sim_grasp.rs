@@ -104,7 +104,14 @@ fn force_tracking_pinches_and_lifts_one_sheet_of_paper_on_the_table() {
         outcome.pinched,
         outcome.lifted_m
     );
-    assert!(outcome.lifted_m > 0.04, "{}", outcome.lifted_m);
+    // Lifted at least the experiments' 3 cm of success (the 5 cm lift less how far the hand
+    // had risen when the squeezed fold was caught).
+    assert!(
+        outcome.lifted_m > 0.03,
+        "{} {:?}",
+        outcome.lifted_m,
+        outcome.events
+    );
     assert_eq!(outcome.slip_count, 0, "paper on the table does not slip");
 }
 

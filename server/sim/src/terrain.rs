@@ -202,6 +202,15 @@ impl Terrain {
             .fold(f64::NEG_INFINITY, f64::max)
     }
 
+    /// Signed distance of world (x, y) past the book's near edge towards the book, metres
+    /// (negative in front of it); `None` on terrains without a book.
+    pub fn book_edge_distance_m(&self, x_m: f64, y_m: f64) -> Option<f64> {
+        match self.spec {
+            TerrainSpec::Book { edge_x_m, .. } => Some(self.past_book_edge_m(edge_x_m, x_m, y_m)),
+            _ => None,
+        }
+    }
+
     /// Signed distance of world (x, y) past the book's near edge towards the book, metres.
     fn past_book_edge_m(&self, edge_x_m: f64, x_m: f64, y_m: f64) -> f64 {
         let [nx, ny] = self.book_normal;

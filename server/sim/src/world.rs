@@ -2,16 +2,16 @@
 
 use std::sync::Arc;
 
-use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector2, Vector3};
 use pptac_devices::{ArmFault, Finger, JOINT_COUNT, JOINTS, JointVector, LabTime, clamp_to_limits};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::hand_model::FingertipKinematics;
+use crate::hand_model::{CollisionSphere, FingertipKinematics};
 use crate::material::{SheetFootprint, SheetSpec};
 use crate::scene::{HandStart, Scene, uniform_within};
-use crate::sheet::{DOME_STIFFNESS_N_PER_MM, SheetState, SheetStep};
-use crate::terrain::{Terrain, TerrainSpec};
+use crate::sheet::{DOME_STIFFNESS_N_PER_MM, SheetBridge, SheetState, SheetStep, rise_between_m};
+use crate::terrain::{BOOK_HEIGHT_M, Terrain, TerrainSpec};
 
 /// Physics step of the sim, nanoseconds (2 ms: well above the motors' and arm's bandwidth).
 pub const PHYSICS_STEP_NS: u64 = 2_000_000;
@@ -132,6 +132,10 @@ impl Default for SimErrors {
 
 /// Load torque below which a joint's link is not held against one side of its play, N m.
 const PLAY_LOAD_NM: f64 = 1e-3;
+
+/// A dome's motion in one physics step below which its friction keeps the direction it had
+/// (it sticks rather than turns), m (0.5 mm/s at 2 ms steps).
+const FRICTION_MOTION_M: f64 = 1e-6;
 
 /// Arm model: how fast the simulated FR3 follows wrist-pose commands.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -303,8 +307,20 @@ pub struct SimWorld {
     actuation: ActuationErrors,
     /// Where each link sits within its play about the horn, rad.
     play_rad: JointVector,
-    /// Torque on each joint from the contacts at the last step, N m.
+    /// Torque on each joint from the contacts at the last step (normal and friction), N m.
     load_torque_nm: JointVector,
+    /// The friction forces' part of `load_torque_nm`, N m.
+    friction_torque_nm: JointVector,
+    /// Direction each dome's friction pushes it, world, unit, along the surface against its
+    /// last motion over what it touches (zero while it touches nothing).
+    friction_direction: [Vector3<f64>; 4],
+    /// The sheet's bridge over a book's edge, where it lies across one.
+    sheet_bridge: Option<SheetBridge>,
+    /// How deep each finger's links and the palm reach into the terrain, m (`Finger::ALL`
+    /// order, then the palm; <= 0 clear of it).
+    link_penetration_m: [f64; 5],
+    /// The hand's collision spheres, reused every step.
+    collision_spheres: Vec<CollisionSphere>,
     /// Hand motors.
     pub hand: SimHandState,
     /// Arm.
@@ -374,6 +390,11 @@ impl SimWorld {
             actuation,
             play_rad: [0.0; JOINT_COUNT],
             load_torque_nm: [0.0; JOINT_COUNT],
+            friction_torque_nm: [0.0; JOINT_COUNT],
+            friction_direction: [Vector3::zeros(); 4],
+            sheet_bridge: None,
+            link_penetration_m: [f64::NEG_INFINITY; 5],
+            collision_spheres: Vec::new(),
             hand: SimHandState {
                 position_rad,
                 velocity_rad_s: [0.0; JOINT_COUNT],
@@ -397,6 +418,7 @@ impl SimWorld {
             sheet_state: SheetState::new(&sheet),
             rng,
         };
+        world.sheet_bridge = sheet_bridge(&world.terrain, &world.sheet);
         world.contacts =
             world.compute_contacts(&world.hand.position_rad, &world.arm.world_from_wrist);
         world
@@ -433,6 +455,7 @@ impl SimWorld {
         self.sheet_state = SheetState::new(&scene.sheet);
         self.sheet = scene.sheet.clone();
         self.sheet_footprint = scene.sheet.footprint();
+        self.sheet_bridge = sheet_bridge(&self.terrain, &self.sheet);
         self.hand_start = scene.hand_start;
         self.contacts = self.compute_contacts(&self.hand.position_rad, &self.arm.world_from_wrist);
     }
@@ -498,9 +521,23 @@ impl SimWorld {
         self.contacts = self.compute_contacts(&self.hand.position_rad, &self.arm.world_from_wrist);
     }
 
-    /// Torque on each joint from the contacts at the last physics step, N m.
+    /// Torque on each joint from the contacts at the last physics step (the domes' normal
+    /// and friction forces), N m.
     pub fn load_torque_nm(&self) -> &JointVector {
         &self.load_torque_nm
+    }
+
+    /// How deep each finger's links and the palm reach into the contact surface, m
+    /// (`Finger::ALL` order, then the palm; negative: clear by at least that much).
+    pub fn link_penetration_m(&self) -> &[f64; 5] {
+        &self.link_penetration_m
+    }
+
+    /// The friction forces' part of [`Self::load_torque_nm`], N m: the most friction can
+    /// hold against each joint's motion (a joint it holds still is in balance anywhere
+    /// within it).
+    pub fn friction_torque_nm(&self) -> &JointVector {
+        &self.friction_torque_nm
     }
 
     /// The links' true angles for encoder readings `encoder_rad`, rad.
@@ -535,6 +572,9 @@ impl SimWorld {
         self.hand.velocity_rad_s = [0.0; JOINT_COUNT];
         self.play_rad = [0.0; JOINT_COUNT];
         self.load_torque_nm = [0.0; JOINT_COUNT];
+        self.friction_torque_nm = [0.0; JOINT_COUNT];
+        self.friction_direction = [Vector3::zeros(); 4];
+        self.link_penetration_m = [f64::NEG_INFINITY; 5];
         self.arm.world_from_wrist = home;
         self.arm.commanded_world_from_wrist = home;
         self.sheet_state = SheetState::new(&self.sheet);
@@ -639,9 +679,30 @@ impl SimWorld {
         self.indenters[sensor.index()] = indenter;
     }
 
-    /// Whether the sheet covers world (x, y), m.
+    /// Whether the sheet covers world (x, y), m (where it lies now: it may have slid).
     pub fn sheet_covers(&self, x_m: f64, y_m: f64) -> bool {
-        self.sheet_footprint.covers(x_m, y_m)
+        let [slid_x, slid_y] = self.sheet_state.slid_m;
+        self.sheet_footprint.covers(x_m - slid_x, y_m - slid_y)
+    }
+
+    /// The sheet's bridge over a book's edge, where it lies across one.
+    pub fn sheet_bridge(&self) -> Option<&SheetBridge> {
+        self.sheet_bridge.as_ref()
+    }
+
+    /// Height of the resting sheet's underside at world (x, y), m: the terrain's, or the
+    /// sheet's bridge over a book's edge where it is suspended there. A dome pressing a
+    /// suspended sheet pushes it down with next to no force (a bridged strip's stiffness
+    /// under a point load is ~1e-4 N/mm for the paper), so contact takes the terrain.
+    pub fn sheet_rest_height_m(&self, x_m: f64, y_m: f64) -> f64 {
+        let terrain_m = self.terrain.height_m(x_m, y_m);
+        match (
+            &self.sheet_bridge,
+            self.terrain.book_edge_distance_m(x_m, y_m),
+        ) {
+            (Some(bridge), Some(past_edge_m)) => terrain_m.max(bridge.height_at_m(-past_edge_m)),
+            _ => terrain_m,
+        }
     }
 
     /// Height of the contact surface (terrain plus the sheet where it lies), world metres.
@@ -684,70 +745,19 @@ impl SimWorld {
     fn step(&mut self, dt_s: f64) {
         let previous_q = self.hand.position_rad;
         let previous_wrist = self.arm.world_from_wrist;
-        let mut q = previous_q;
-        if self.hand.torque_enabled {
-            let motor = &self.motor;
-            // The position loop drives with a current proportional to the error up to its
-            // limit; the contacts' torque on the joint, in the same units, pushes back. At rest
-            // the current balances the load: a loaded joint sits off its goal (deflection) and
-            // one loaded beyond the current limit's torque is pushed back (it stalls).
-            let max_error_rad = motor.current_limit_ma / motor.current_per_error_ma_rad;
-            let stiffness_nm_rad =
-                motor.torque_per_current_nm_a * motor.current_per_error_ma_rad * 1e-3;
-            for (joint, value) in q.iter_mut().enumerate() {
-                let drive =
-                    (self.hand.goal_rad[joint] - *value).clamp(-max_error_rad, max_error_rad);
-                let load = self.load_torque_nm[joint] / stiffness_nm_rad;
-                let speed = ((drive + load) / motor.time_constant_s)
-                    .clamp(-motor.max_speed_rad_s, motor.max_speed_rad_s);
-                *value += speed * dt_s;
-            }
-        }
-        let half_play = 0.5 * self.actuation.backlash_rad;
-        for joint in 0..JOINT_COUNT {
-            let load = self.load_torque_nm[joint];
-            let moved = q[joint] - previous_q[joint];
-            // A loaded link rests against the side of its play the load pushes it to; an
-            // unloaded one trails the horn that drags it.
-            if load.abs() > PLAY_LOAD_NM {
-                self.play_rad[joint] = half_play * load.signum();
-            } else if moved != 0.0 {
-                self.play_rad[joint] = -half_play * moved.signum();
-            }
-        }
+        let mut q = if self.hand.torque_enabled {
+            self.driven_joints(dt_s)
+        } else {
+            previous_q
+        };
+        self.settle_play(&q, &previous_q);
         let wrist = if self.arm.stopped {
             previous_wrist
         } else {
             self.step_arm(dt_s)
         };
-
-        let mut contacts = self.compute_contacts(&q, &wrist);
-        let mut blocked = [false; 4];
-        for finger in Finger::ALL {
-            let i = finger.index();
-            if contacts[i].max_indentation_mm > MAX_INDENTATION_MM
-                && contacts[i].max_indentation_mm > self.contacts[i].max_indentation_mm
-            {
-                blocked[i] = true;
-                for (joint, spec) in JOINTS.iter().enumerate() {
-                    if spec.finger == finger {
-                        q[joint] = previous_q[joint];
-                    }
-                }
-            }
-        }
-        let mut final_wrist = wrist;
-        if blocked.iter().any(|&b| b) {
-            contacts = self.compute_contacts(&q, &wrist);
-            let arm_still_pushes = (0..4).any(|i| {
-                contacts[i].max_indentation_mm > MAX_INDENTATION_MM
-                    && contacts[i].max_indentation_mm > self.contacts[i].max_indentation_mm
-            });
-            if arm_still_pushes {
-                final_wrist = previous_wrist;
-                contacts = self.compute_contacts(&q, &final_wrist);
-            }
-        }
+        let (contacts, final_wrist) =
+            self.stop_at_the_terrain(&mut q, &previous_q, wrist, previous_wrist);
 
         for joint in 0..JOINT_COUNT {
             self.hand.velocity_rad_s[joint] = (q[joint] - previous_q[joint]) / dt_s;
@@ -761,10 +771,136 @@ impl SimWorld {
                 noise
             };
         }
+        self.step_sheet_and_loads(&contacts, &q, &final_wrist, dt_s);
+        self.hand.position_rad = q;
+        self.arm.world_from_wrist = final_wrist;
+        self.contacts = contacts;
+    }
+
+    /// Where the motors move the joints in one step, rad: the position loop drives with a
+    /// current proportional to the error up to its limit; the contacts' torque on the joint,
+    /// in the same units, pushes back. At rest the current balances the load: a loaded joint
+    /// sits off its goal (deflection) and one loaded beyond the current limit's torque is
+    /// pushed back (it stalls).
+    fn driven_joints(&self, dt_s: f64) -> JointVector {
+        let motor = &self.motor;
+        let max_error_rad = motor.current_limit_ma / motor.current_per_error_ma_rad;
+        let stiffness_nm_rad =
+            motor.torque_per_current_nm_a * motor.current_per_error_ma_rad * 1e-3;
+        let mut q = self.hand.position_rad;
+        for (joint, value) in q.iter_mut().enumerate() {
+            let drive = (self.hand.goal_rad[joint] - *value).clamp(-max_error_rad, max_error_rad);
+            let friction_nm = self.friction_torque_nm[joint];
+            let load = (self.load_torque_nm[joint] - friction_nm) / stiffness_nm_rad;
+            let free_speed = (drive + load) / motor.time_constant_s;
+            // Friction only slows a joint: it neither drives it nor turns it back, so a joint
+            // whose drive it exceeds sticks.
+            let friction_speed = friction_nm / stiffness_nm_rad / motor.time_constant_s;
+            let speed = if friction_speed * free_speed < 0.0 {
+                if friction_speed.abs() < free_speed.abs() {
+                    free_speed + friction_speed
+                } else {
+                    0.0
+                }
+            } else {
+                free_speed
+            };
+            *value += speed.clamp(-motor.max_speed_rad_s, motor.max_speed_rad_s) * dt_s;
+        }
+        q
+    }
+
+    /// Where each link rests within its play after the horns moved from `previous_q` to `q`.
+    fn settle_play(&mut self, q: &JointVector, previous_q: &JointVector) {
+        let half_play = 0.5 * self.actuation.backlash_rad;
+        for joint in 0..JOINT_COUNT {
+            // Friction holds a link where it is within its play rather than pushing it across.
+            let load = self.load_torque_nm[joint] - self.friction_torque_nm[joint];
+            let moved = q[joint] - previous_q[joint];
+            // A loaded link rests against the side of its play the load pushes it to; an
+            // unloaded one trails the horn that drags it.
+            if load.abs() > PLAY_LOAD_NM {
+                self.play_rad[joint] = half_play * load.signum();
+            } else if moved != 0.0 {
+                self.play_rad[joint] = -half_play * moved.signum();
+            }
+        }
+    }
+
+    /// Undoes the motion that would push a dome deeper than [`MAX_INDENTATION_MM`] or a link
+    /// or the palm deeper into the terrain: the finger's joints go back to `previous_q`, and
+    /// the wrist to `previous_wrist` if the arm still pushes. Answers the contacts where the
+    /// hand ends and the wrist pose.
+    fn stop_at_the_terrain(
+        &mut self,
+        q: &mut JointVector,
+        previous_q: &JointVector,
+        wrist: Isometry3<f64>,
+        previous_wrist: Isometry3<f64>,
+    ) -> ([DomeContact; 4], Isometry3<f64>) {
+        let hold_finger = |q: &mut JointVector, finger: Finger| {
+            for (joint, spec) in JOINTS.iter().enumerate() {
+                if spec.finger == finger {
+                    q[joint] = previous_q[joint];
+                }
+            }
+        };
+        let too_deep = |contacts: &[DomeContact; 4], i: usize| {
+            contacts[i].max_indentation_mm > MAX_INDENTATION_MM
+                && contacts[i].max_indentation_mm > self.contacts[i].max_indentation_mm
+        };
+        let mut contacts = self.compute_contacts(q, &wrist);
+        let mut final_wrist = wrist;
+        if (0..4).any(|i| too_deep(&contacts, i)) {
+            for finger in Finger::ALL {
+                if too_deep(&contacts, finger.index()) {
+                    hold_finger(q, finger);
+                }
+            }
+            contacts = self.compute_contacts(q, &wrist);
+            if (0..4).any(|i| too_deep(&contacts, i)) {
+                final_wrist = previous_wrist;
+                contacts = self.compute_contacts(q, &final_wrist);
+            }
+        }
+
+        // Links and palm are rigid: a finger whose links would reach deeper into the terrain
+        // stays where it was, and so does the arm if it still pushes one deeper.
+        let before_m = self.link_penetration_m.map(|depth_m| depth_m.max(0.0));
+        let deeper = |now: &[f64; 5], i: usize| now[i] > before_m[i];
+        let mut penetration = self.link_penetration(q, &final_wrist);
+        if (0..5).any(|i| deeper(&penetration, i)) {
+            for finger in Finger::ALL {
+                if deeper(&penetration, finger.index()) {
+                    hold_finger(q, finger);
+                }
+            }
+            penetration = self.link_penetration(q, &final_wrist);
+            if (0..5).any(|i| deeper(&penetration, i)) {
+                final_wrist = previous_wrist;
+                penetration = self.link_penetration(q, &final_wrist);
+            }
+            contacts = self.compute_contacts(q, &final_wrist);
+        }
+        self.link_penetration_m = penetration;
+        (contacts, final_wrist)
+    }
+
+    /// Advances the sheet under the domes' new `contacts` and works out the joints' load
+    /// from the domes' normal and friction forces, with the hand at `q` and the wrist at
+    /// `wrist`.
+    fn step_sheet_and_loads(
+        &mut self,
+        contacts: &[DomeContact; 4],
+        q: &JointVector,
+        wrist: &Isometry3<f64>,
+        dt_s: f64,
+    ) {
         let previous_centres = self.dome_centres_m(&self.contacts);
-        let centres = self.dome_centres_m(&contacts);
+        let centres = self.dome_centres_m(contacts);
         let indentation = contacts.map(|contact| contact.max_indentation_mm);
-        let surface_z_m = self.surface_height_m(centres[0].x, centres[0].y);
+        let surface_z_m = centres.map(|centre| self.surface_height_m(centre.x, centre.y));
+        let rise_m = self.sheet_rise_between_sides_m(&centres, &indentation);
         self.sheet_state.step(
             &self.sheet,
             &SheetStep {
@@ -772,27 +908,115 @@ impl SimWorld {
                 centres_m: &centres,
                 indentation_mm: &indentation,
                 dome_radius_m: self.dome.radius_mm * 1e-3,
-                surface_z_m,
+                surface_z_m: &surface_z_m,
+                rise_m,
                 dt_s,
             },
         );
-        let forces_world_n = contacts.map(|contact| {
+        for (f, direction) in self.friction_direction.iter_mut().enumerate() {
+            let normal = contacts[f].force_direction_world;
+            let moved = centres[f] - previous_centres[f];
+            let along_surface = moved - normal * moved.dot(&normal);
+            if indentation[f] <= 0.0 {
+                *direction = Vector3::zeros();
+            } else if along_surface.norm() > FRICTION_MOTION_M {
+                *direction = -along_surface.normalize();
+            }
+        }
+        let normal_forces_n = contacts.map(|contact| {
             contact.force_direction_world * (DOME_STIFFNESS_N_PER_MM * contact.max_indentation_mm)
         });
+        let friction_forces_n: [Vector3<f64>; 4] =
+            std::array::from_fn(|f| self.friction_direction[f] * self.sheet_state.friction_n[f]);
         let centre_sensor_m = Point3::from(self.dome.centre_sensor_mm.coords * 1e-3);
-        self.load_torque_nm = if self.errors.compliance && indentation.iter().any(|&d| d > 0.0) {
-            self.kinematics.joint_torques_nm(
-                &final_wrist,
-                &self.link_rad(&q),
-                &centre_sensor_m,
-                &forces_world_n,
-            )
-        } else {
-            [0.0; JOINT_COUNT]
+        let link_rad = self.link_rad(q);
+        let torques = |forces_world_n: &[Vector3<f64>; 4]| {
+            self.kinematics
+                .joint_torques_nm(wrist, &link_rad, &centre_sensor_m, forces_world_n)
         };
-        self.hand.position_rad = q;
-        self.arm.world_from_wrist = final_wrist;
-        self.contacts = contacts;
+        (self.load_torque_nm, self.friction_torque_nm) =
+            if self.errors.compliance && indentation.iter().any(|&d| d > 0.0) {
+                let normal_nm = torques(&normal_forces_n);
+                let friction_nm = torques(&friction_forces_n);
+                (
+                    std::array::from_fn(|joint| normal_nm[joint] + friction_nm[joint]),
+                    friction_nm,
+                )
+            } else {
+                ([0.0; JOINT_COUNT], [0.0; JOINT_COUNT])
+            };
+    }
+
+    /// How deep each finger's links and the palm reach into the contact surface with the
+    /// hand's encoders at `encoder_rad` and the wrist at `world_from_wrist`, m (`Finger::ALL`
+    /// order, then the palm; negative: clear by at least that much).
+    fn link_penetration(
+        &mut self,
+        encoder_rad: &JointVector,
+        world_from_wrist: &Isometry3<f64>,
+    ) -> [f64; 5] {
+        let mut spheres = std::mem::take(&mut self.collision_spheres);
+        self.kinematics.collision_spheres(
+            world_from_wrist,
+            &self.link_rad(encoder_rad),
+            &mut spheres,
+        );
+        let mut penetration = [f64::NEG_INFINITY; 5];
+        let thickness_m = self.sheet.thickness_m();
+        for sphere in &spheres {
+            let centre = sphere.centre_m;
+            let bottom_m = centre.z - sphere.radius_m;
+            let slot = sphere.finger.map_or(4, Finger::index);
+            // Above everything near it: clear by at least the gap to the surface's bound,
+            // without evaluating the surface.
+            let highest_m = self
+                .terrain
+                .max_height_near_m(centre.x, centre.y, sphere.radius_m)
+                + thickness_m;
+            let depth_m = if bottom_m > highest_m {
+                highest_m - bottom_m
+            } else {
+                self.surface_height_m(centre.x, centre.y) - bottom_m
+            };
+            penetration[slot] = penetration[slot].max(depth_m);
+        }
+        self.collision_spheres = spheres;
+        penetration
+    }
+
+    /// How far the resting sheet rises between the thumb and the fingers above the straight
+    /// line between where they hold it, m: where a side touches, its domes press the sheet
+    /// onto the terrain; where it does not, the sheet lies at rest.
+    fn sheet_rise_between_sides_m(
+        &self,
+        centres_m: &[Point3<f64>; 4],
+        indentation_mm: &[f64; 4],
+    ) -> f64 {
+        let held = |members: &[Finger]| {
+            let touching: Vec<&Finger> = members
+                .iter()
+                .filter(|f| indentation_mm[f.index()] > 0.0)
+                .collect();
+            let chosen: Vec<&Finger> = if touching.is_empty() {
+                members.iter().collect()
+            } else {
+                touching.clone()
+            };
+            let xy = chosen
+                .iter()
+                .map(|f| centres_m[f.index()].coords.xy())
+                .sum::<Vector2<f64>>()
+                / chosen.len() as f64;
+            let z = if touching.is_empty() {
+                self.sheet_rest_height_m(xy.x, xy.y)
+            } else {
+                self.terrain.height_m(xy.x, xy.y)
+            };
+            Point3::new(xy.x, xy.y, z)
+        };
+        let thumb = held(&[Finger::Thumb]);
+        let fingers = held(&[Finger::Index, Finger::Middle, Finger::Ring]);
+        rise_between_m(|x, y| self.sheet_rest_height_m(x, y), &thumb, &fingers)
     }
 
     fn step_arm(&self, dt_s: f64) -> Isometry3<f64> {
@@ -835,8 +1059,10 @@ impl SimWorld {
             let reach_m = self.dome.bounding_radius_mm * 1e-3;
             let highest = self.terrain.max_height_near_m(origin.x, origin.y, reach_m)
                 + self.sheet.thickness_m();
-            let terrain_mm = if origin.z - reach_m > highest {
-                0.0
+            // The indented points' normals weighted by their indentation: the direction of the
+            // resultant of a contact pressure proportional to indentation, sensor frame.
+            let (terrain_mm, pressed_normal) = if origin.z - reach_m > highest {
+                (0.0, Vector3::zeros())
             } else {
                 // A point above the highest surface near the dome cannot be pressed: its
                 // world height is one row of the rotation away, the surface a spline away.
@@ -849,9 +1075,15 @@ impl SimWorld {
                 self.dome
                     .points_sensor_mm
                     .iter()
-                    .filter(|point| (z_row * point.coords)[0] + origin.z <= highest)
-                    .map(|point| self.terrain_indentation_mm(&world_from_sensor, point))
-                    .fold(0.0, f64::max)
+                    .zip(&self.dome.normals_sensor)
+                    .filter(|(point, _)| (z_row * point.coords)[0] + origin.z <= highest)
+                    .fold(
+                        (0.0_f64, Vector3::zeros()),
+                        |(deepest_mm, sum), (point, normal)| {
+                            let depth_mm = self.terrain_indentation_mm(&world_from_sensor, point);
+                            (deepest_mm.max(depth_mm), sum + normal * depth_mm)
+                        },
+                    )
             };
             let fold_mm = if self.sheet_state.pinched {
                 self.dome
@@ -866,10 +1098,14 @@ impl SimWorld {
             } else {
                 0.0
             };
+            // The push acts against the pressed part's mean outward normal: up on a level
+            // surface, against the climb on a rising one, sideways on an edge.
             let force_direction_world = if fold_mm > terrain_mm {
                 self.sheet_state
                     .fold_plane(finger, &centres, &self.sheet)
                     .map_or(Vector3::z(), |(normal, _)| -normal)
+            } else if let Some(outward) = pressed_normal.try_normalize(1e-12) {
+                -(world_from_sensor.rotation * outward)
             } else {
                 Vector3::z()
             };
@@ -890,6 +1126,26 @@ impl SimWorld {
     pub fn noise(&mut self) -> f64 {
         standard_normal(&mut self.rng)
     }
+}
+
+/// The bridge of `sheet` over the book's edge of `terrain`, if the sheet lies across it.
+fn sheet_bridge(terrain: &Terrain, sheet: &SheetSpec) -> Option<SheetBridge> {
+    let (sin_yaw, cos_yaw) = sheet.yaw_deg.to_radians().sin_cos();
+    let [half_x, half_y] = sheet.size_m.map(|side| 0.5 * side);
+    let mut past_edge_m = [(-1.0, -1.0), (-1.0, 1.0), (1.0, -1.0), (1.0, 1.0)]
+        .into_iter()
+        .filter_map(|(sx, sy)| {
+            let (along_x, along_y) = (sx * half_x, sy * half_y);
+            let x = sheet.centre_m[0] + cos_yaw * along_x - sin_yaw * along_y;
+            let y = sheet.centre_m[1] + sin_yaw * along_x + cos_yaw * along_y;
+            terrain.book_edge_distance_m(x, y)
+        });
+    let (mut on_book, mut off_book) = (false, false);
+    for distance in past_edge_m.by_ref() {
+        on_book |= distance > 0.0;
+        off_book |= distance < 0.0;
+    }
+    (on_book && off_book).then(|| SheetBridge::new(sheet, BOOK_HEIGHT_M))
 }
 
 /// One standard normal sample (Box-Muller).

@@ -1,6 +1,7 @@
 //! The hand's actuation errors reach its links: an encoder offset moves the fingertip as the
 //! kinematics says, a finger pressed into the table sits off its goal by its load over the
-//! position loop's stiffness with the current that balances the load, a finger loaded past
+//! position loop's stiffness (give or take what the dome's friction holds) with the current
+//! that balances the load, a finger loaded past
 //! its current limit's torque stalls, a finger driven into the terrain jams with its current
 //! at the limit, and the joint torques match the kinematics' finite differences.
 
@@ -25,6 +26,15 @@ fn press_the_table(world: &mut SimWorld) -> JointVector {
     let settled = world.time().as_secs_f64() + 1.5;
     world.advance_to(LabTime::from_secs_f64(settled));
     goal
+}
+
+/// Advances the world by `seconds` in steps short enough to be integrated, not skipped.
+fn run_for(world: &mut SimWorld, seconds: f64) {
+    let end = world.time().as_secs_f64() + seconds;
+    while world.time().as_secs_f64() < end - 1e-9 {
+        let next = (world.time().as_secs_f64() + 0.1).min(end);
+        world.advance_to(LabTime::from_secs_f64(next));
+    }
 }
 
 /// The index finger's joints.
@@ -83,22 +93,34 @@ fn a_finger_pressed_into_the_table_sits_off_its_goal_with_the_current_that_holds
         "index dome pressed {:.2} mm ({depths:?})",
         depths[index]
     );
+    // The dome's friction on the table holds the finger anywhere within what it can carry:
+    // the joint settles where the position loop's push balances the normal load give or
+    // take the friction's torque.
+    let friction = *world.friction_torque_nm();
     let load = *world.load_torque_nm();
+    let normal_load: JointVector = std::array::from_fn(|joint| load[joint] - friction[joint]);
     let stiffness_nm_rad = 0.93 / 1.80 * 1.5;
+    assert!(
+        friction.iter().any(|nm| nm.abs() > 1e-3),
+        "the dome's friction loads the finger"
+    );
     for joint in index_joints() {
         let deflection = goal[joint] - world.hand.position_rad[joint];
-        let expected = -load[joint] / stiffness_nm_rad;
+        let expected = -normal_load[joint] / stiffness_nm_rad;
+        let give_rad = friction[joint].abs() / stiffness_nm_rad;
         assert!(
-            (deflection - expected).abs() < 0.2 * expected.abs().max(1e-3),
-            "{}: sits {deflection:.4} rad off its goal, load {:.4} N m wants {expected:.4}",
+            (deflection - expected).abs() < give_rad + 0.2 * expected.abs().max(1e-3),
+            "{}: sits {deflection:.4} rad off its goal, normal load {:.4} N m wants {expected:.4} +- {give_rad:.4}",
             JOINTS[joint].name,
-            load[joint]
+            normal_load[joint]
         );
-        // Present current balances the load (within the reading's noise).
-        let holding_ma = -load[joint] / (0.93 / 1.80) * 1e3;
+        // Present current is the push that balances the load (within the reading's noise).
+        let holding_ma = -normal_load[joint] / (0.93 / 1.80) * 1e3;
+        let give_ma = friction[joint].abs() / (0.93 / 1.80) * 1e3;
         assert!(
-            (world.hand.current_ma[joint] - holding_ma).abs() < 20.0 + 0.2 * holding_ma.abs(),
-            "{}: {} mA, the load wants {holding_ma:.0} mA",
+            (world.hand.current_ma[joint] - holding_ma).abs()
+                < give_ma + 20.0 + 0.2 * holding_ma.abs(),
+            "{}: {} mA, the normal load wants {holding_ma:.0} +- {give_ma:.0} mA",
             JOINTS[joint].name,
             world.hand.current_ma[joint]
         );
@@ -268,4 +290,136 @@ fn a_finger_loaded_past_its_current_limit_stalls_with_the_current_at_the_limit()
         world.hand.current_ma[mcp]
     );
     assert!(world.hand.velocity_rad_s[mcp].abs() < 0.01, "it stopped");
+}
+
+#[test]
+fn a_flat_hand_lowered_onto_the_table_stops_on_its_links_and_palm() {
+    let lab = urdf_lab();
+    let mut shared = lab.world().lock();
+    let world = &mut shared.world;
+    world.set_actuation(ActuationErrors::default());
+    world.reset_for_trial();
+    // Fingers straight (as after power-up): the domes point along the palm, the phalanges
+    // and the palm face the table.
+    world.set_goal_rad(&[0.0; JOINT_COUNT]);
+    run_for(world, 1.0);
+    let mut lowered = world.arm.world_from_wrist;
+    lowered.translation.vector.z -= 0.3;
+    world.arm.commanded_world_from_wrist = lowered;
+    run_for(world, 2.5);
+    let penetration_m = *world.link_penetration_m();
+    let deepest_m = penetration_m
+        .iter()
+        .copied()
+        .fold(f64::NEG_INFINITY, f64::max);
+    // Something rests on the table, no deeper than the last 2 ms step's motion.
+    assert!(
+        deepest_m > -1e-3 && deepest_m < 1e-3,
+        "links and palm reach {penetration_m:?} m into the table"
+    );
+    assert!(
+        world.arm.world_from_wrist.translation.z > lowered.translation.z + 0.1,
+        "the arm stopped on the hand"
+    );
+    let depths = world.contacts().map(|contact| contact.max_indentation_mm);
+    assert!(depths.iter().all(|&d| d < MAX_INDENTATION_MM), "{depths:?}");
+}
+
+#[test]
+fn a_dome_pressed_on_a_slope_is_pushed_along_its_normal() {
+    let lab = urdf_lab();
+    let mut shared = lab.world().lock();
+    let world = &mut shared.world;
+    world.set_scene(&pptac_sim::Scene {
+        terrain: pptac_sim::TerrainSpec::Slope { angle_deg: 20.0 },
+        ..pptac_sim::Scene::default()
+    });
+    world.set_actuation(ActuationErrors::default());
+    world.reset_for_trial();
+    // Down at 1 cm/s until a dome is pressed 0.5 mm, then let it settle.
+    while world
+        .contacts()
+        .iter()
+        .all(|contact| contact.max_indentation_mm < 0.5)
+    {
+        let mut lower = world.arm.world_from_wrist;
+        lower.translation.vector.z -= 0.0001;
+        world.arm.commanded_world_from_wrist = lower;
+        run_for(world, 0.01);
+        assert!(world.time().as_secs_f64() < 20.0, "never reached the slope");
+    }
+    run_for(world, 0.5);
+    let (sin, cos) = 20.0_f64.to_radians().sin_cos();
+    let slope_normal = Vector3::new(-sin, 0.0, cos);
+    let pressed: Vec<_> = world
+        .contacts()
+        .iter()
+        .filter(|contact| contact.max_indentation_mm > 0.3)
+        .collect();
+    assert!(!pressed.is_empty());
+    for contact in pressed {
+        let off_deg = contact
+            .force_direction_world
+            .angle(&slope_normal)
+            .to_degrees();
+        assert!(off_deg < 3.0, "{off_deg} degrees off the slope's normal");
+    }
+}
+
+#[test]
+fn a_dome_dragged_over_the_table_is_held_back_by_its_friction() {
+    let lab = urdf_lab();
+    let mut shared = lab.world().lock();
+    let world = &mut shared.world;
+    world.set_actuation(ActuationErrors::default());
+    press_the_table(world);
+    let index = Finger::Index.index();
+    let depth_mm = world.contacts()[index].max_indentation_mm;
+    assert!(depth_mm > 0.3, "{depth_mm}");
+    // Drag the whole hand 1 cm sideways (world -y) at 2 cm/s.
+    let start = world.arm.world_from_wrist;
+    for step in 1..=50 {
+        let mut target = start;
+        target.translation.vector.y -= 0.01 * f64::from(step) / 50.0;
+        world.arm.commanded_world_from_wrist = target;
+        run_for(world, 0.01);
+    }
+    let sheet = world.sheet_state();
+    let friction = world.sheet().friction();
+    let normal_n = world.contacts()[index].max_indentation_mm;
+    // Sliding over the sheet it meets the dome's friction; dragging it, at least the
+    // terrain's friction under it.
+    let friction_n = sheet.friction_n[index];
+    assert!(
+        friction_n >= friction.terrain * normal_n - 1e-9
+            && friction_n <= friction.fingertip * normal_n + 0.2,
+        "{friction_n} N at {normal_n} N normal"
+    );
+    // It loads the finger's joints against the motion: the torque a force along +y (the
+    // friction's direction) gives them.
+    let torque = world.friction_torque_nm();
+    let hand = UrdfHand::pptac().unwrap();
+    let centre_m = Point3::new(0.0, 0.0, 0.006);
+    let mut along_y = [Vector3::zeros(); 4];
+    along_y[index] = Vector3::y() * friction_n;
+    let expected = hand.joint_torques_nm(
+        &world.arm.world_from_wrist,
+        &world.hand.position_rad,
+        &centre_m,
+        &along_y,
+    );
+    let loaded: Vec<usize> = index_joints()
+        .into_iter()
+        .filter(|&joint| expected[joint].abs() > 1e-3)
+        .collect();
+    assert!(!loaded.is_empty(), "a +y force gives {expected:?}");
+    for joint in loaded {
+        assert!(
+            (torque[joint] - expected[joint]).abs() < 0.1 * expected[joint].abs(),
+            "{}: friction torque {:.5} N m, a +y force of {friction_n:.3} N gives {:.5}",
+            JOINTS[joint].name,
+            torque[joint],
+            expected[joint]
+        );
+    }
 }

@@ -105,3 +105,46 @@ fn drawn_friction_replaces_the_materials() {
     .unwrap_err();
     assert!(error.contains("yaw_deg"), "{error}");
 }
+
+#[test]
+fn a_sheet_across_the_book_edge_bridges_down_to_the_table() {
+    let lab = urdf_lab();
+    let mut world = lab.world().lock();
+    let book = TerrainSpec::Book {
+        edge_x_m: 0.0,
+        yaw_deg: 0.0,
+    };
+    world.world.set_scene(&Scene {
+        terrain: book.clone(),
+        ..Scene::default()
+    });
+    let bridge = *world
+        .world
+        .sheet_bridge()
+        .expect("an A4 sheet centred on the edge");
+    // Paper: (24 D h / q)^(1/4) = 0.111 m.
+    assert!((bridge.length_m - 0.111).abs() < 0.001, "{bridge:?}");
+    // On the book it lies on the book; in front of the edge it hangs above the table and
+    // comes down to it at the lift-off length; the contact surface stays the terrain's (a
+    // dome pressing the suspended sheet pushes it down with next to no force).
+    let rest = |x: f64| world.world.sheet_rest_height_m(x, 0.0);
+    assert_eq!(rest(0.05), 0.02);
+    let halfway = rest(-0.5 * bridge.length_m);
+    assert!((halfway - 0.02 * 0.1875).abs() < 1e-9, "{halfway}");
+    assert_eq!(rest(-bridge.length_m - 0.005), 0.0);
+    assert_eq!(
+        world.world.surface_height_m(-0.05, 0.0),
+        SheetSpec::default().thickness_m()
+    );
+    // A sheet that does not reach the book lies flat.
+    world.world.set_scene(&Scene {
+        terrain: book,
+        sheet: SheetSpec {
+            centre_m: [-0.3, 0.0],
+            ..SheetSpec::default()
+        },
+        ..Scene::default()
+    });
+    assert!(world.world.sheet_bridge().is_none());
+    assert_eq!(world.world.sheet_rest_height_m(-0.05, 0.0), 0.0);
+}

@@ -40,6 +40,26 @@ struct JointNode {
     axis: Unit<Vector3<f64>>,
 }
 
+/// A link's collision cylinder from the URDF, in its joint's frame (the link frame).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LinkCylinder {
+    /// The cylinder's frame in the link's: centred, its axis along z, metres.
+    pub link_from_cylinder: Isometry3<f64>,
+    /// Radius, m.
+    pub radius_m: f64,
+    /// Length along the axis, m.
+    pub length_m: f64,
+}
+
+/// The palm's collision box from the URDF, in the palm frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PalmBox {
+    /// The box's frame in the palm's: centred, its edges along the axes, metres.
+    pub palm_from_box: Isometry3<f64>,
+    /// Half of each side, m.
+    pub half_size_m: Vector3<f64>,
+}
+
 /// Kinematic model of the hand, built once from a URDF; evaluating it does not allocate.
 ///
 /// Per-finger arrays follow [`Finger::ALL`] (thumb, index, middle, ring: sensor order);
@@ -58,6 +78,9 @@ pub struct HandKinematics {
     keypoint_base: [usize; FINGER_COUNT],
     keypoint_names: [&'static str; KEYPOINT_COUNT],
     limits_rad: [(f64, f64); JOINT_COUNT],
+    /// Each joint's child link's collision cylinder, where the URDF gives one.
+    link_cylinders: [Option<LinkCylinder>; JOINT_COUNT],
+    palm_box: Option<PalmBox>,
 }
 
 /// Everything forward kinematics computes for one hand configuration, world frame, metres.
@@ -233,7 +256,30 @@ impl HandKinematics {
             keypoint_names[base + CHAIN_LENGTH - 1] = TIP_NAMES[f];
         }
 
+        let link_cylinders = std::array::from_fn(|k| {
+            collision_of(robot, &joint_urdf[k].child.link).and_then(|(pose, geometry)| {
+                match *geometry {
+                    Geometry::Cylinder { radius, length } => Some(LinkCylinder {
+                        link_from_cylinder: pose,
+                        radius_m: radius,
+                        length_m: length,
+                    }),
+                    _ => None,
+                }
+            })
+        });
+        let palm_box =
+            collision_of(robot, crate::PALM_LINK).and_then(|(pose, geometry)| match geometry {
+                Geometry::Box { size } => Some(PalmBox {
+                    palm_from_box: pose,
+                    half_size_m: Vector3::new(size[0], size[1], size[2]) * 0.5,
+                }),
+                _ => None,
+            });
+
         Ok(Self {
+            link_cylinders,
+            palm_box,
             joints,
             chains,
             distal_from_sensor,
@@ -261,6 +307,18 @@ impl HandKinematics {
     /// Dome radius of a finger, metres (from the dome link's sphere in the URDF).
     pub fn dome_radius_m(&self, finger: Finger) -> f64 {
         self.dome_radius_m[finger.index()]
+    }
+
+    /// The collision cylinder of joint `joint`'s child link (JOINTS order), if the URDF
+    /// gives one; it moves with [`HandPose::world_from_joint`].
+    pub fn link_cylinder(&self, joint: usize) -> Option<&LinkCylinder> {
+        self.link_cylinders.get(joint).and_then(Option::as_ref)
+    }
+
+    /// The palm's collision box, if the URDF gives one; it moves with
+    /// [`HandPose::world_from_palm`].
+    pub fn palm_box(&self) -> Option<&PalmBox> {
+        self.palm_box.as_ref()
     }
 
     /// The fixed mount between the wrist and the palm.
@@ -457,6 +515,23 @@ fn below_distal(
         .map(|l| l.name.as_str())
         .ok_or_else(|| KinematicsError::MissingLink(link.to_owned()))?;
     Ok(tree.fixed_path_up(name, |l| l == distal_link)?.1)
+}
+
+/// The first collision element of link `name`: its pose in the link frame and its geometry.
+fn collision_of<'r>(robot: &'r Robot, name: &str) -> Option<(Isometry3<f64>, &'r Geometry)> {
+    let collision = robot
+        .links
+        .iter()
+        .find(|l| l.name == name)?
+        .collision
+        .first()?;
+    let [x, y, z] = *collision.origin.xyz;
+    let [roll, pitch, yaw] = *collision.origin.rpy;
+    let pose = Isometry3::from_parts(
+        nalgebra::Translation3::new(x, y, z),
+        UnitQuaternion::from_euler_angles(roll, pitch, yaw),
+    );
+    Some((pose, &collision.geometry))
 }
 
 fn dome_sphere_radius(robot: &Robot, dome_link: &str) -> Result<f64, KinematicsError> {

@@ -17,8 +17,8 @@ mod tree;
 
 pub use arm::{ARM_JOINT_COUNT, ArmJacobian, ArmKinematics};
 pub use hand::{
-    HAND_DOF, HandJacobians, HandKinematics, HandPose, KEYPOINT_COUNT, PointJacobian,
-    WRIST_ROTATION_COLUMN, WRIST_TRANSLATION_COLUMN,
+    HAND_DOF, HandJacobians, HandKinematics, HandPose, KEYPOINT_COUNT, LinkCylinder, PalmBox,
+    PointJacobian, WRIST_ROTATION_COLUMN, WRIST_TRANSLATION_COLUMN,
 };
 
 /// The hand alone (root link `palm`), as written by `urdf/generate_urdf.py`.
