@@ -838,48 +838,33 @@ impl SimWorld {
         wrist: Isometry3<f64>,
         previous_wrist: Isometry3<f64>,
     ) -> ([DomeContact; 4], Isometry3<f64>) {
-        let hold_finger = |q: &mut JointVector, finger: Finger| {
-            for (joint, spec) in JOINTS.iter().enumerate() {
-                if spec.finger == finger {
-                    q[joint] = previous_q[joint];
-                }
-            }
-        };
-        let too_deep = |contacts: &[DomeContact; 4], i: usize| {
-            contacts[i].max_indentation_mm > MAX_INDENTATION_MM
-                && contacts[i].max_indentation_mm > self.contacts[i].max_indentation_mm
-        };
-        let mut contacts = self.compute_contacts(q, &wrist);
         let mut final_wrist = wrist;
-        if (0..4).any(|i| too_deep(&contacts, i)) {
-            for finger in Finger::ALL {
-                if too_deep(&contacts, finger.index()) {
-                    hold_finger(q, finger);
-                }
-            }
-            contacts = self.compute_contacts(q, &wrist);
-            if (0..4).any(|i| too_deep(&contacts, i)) {
-                final_wrist = previous_wrist;
-                contacts = self.compute_contacts(q, &final_wrist);
-            }
-        }
-
+        let before_mm = self.contacts.map(|contact| contact.max_indentation_mm);
+        let (mut contacts, _) = hold_back(
+            q,
+            previous_q,
+            &mut final_wrist,
+            &previous_wrist,
+            |q, wrist| self.compute_contacts(q, wrist),
+            |contacts: &[DomeContact; 4], i| {
+                contacts[i].max_indentation_mm > MAX_INDENTATION_MM
+                    && contacts[i].max_indentation_mm > before_mm[i]
+            },
+            4,
+        );
         // Links and palm are rigid: a finger whose links would reach deeper into the terrain
         // stays where it was, and so does the arm if it still pushes one deeper.
         let before_m = self.link_penetration_m.map(|depth_m| depth_m.max(0.0));
-        let deeper = |now: &[f64; 5], i: usize| now[i] > before_m[i];
-        let mut penetration = self.link_penetration(q, &final_wrist);
-        if (0..5).any(|i| deeper(&penetration, i)) {
-            for finger in Finger::ALL {
-                if deeper(&penetration, finger.index()) {
-                    hold_finger(q, finger);
-                }
-            }
-            penetration = self.link_penetration(q, &final_wrist);
-            if (0..5).any(|i| deeper(&penetration, i)) {
-                final_wrist = previous_wrist;
-                penetration = self.link_penetration(q, &final_wrist);
-            }
+        let (penetration, held) = hold_back(
+            q,
+            previous_q,
+            &mut final_wrist,
+            &previous_wrist,
+            |q, wrist| self.link_penetration(q, wrist),
+            |penetration: &[f64; 5], i| penetration[i] > before_m[i],
+            5,
+        );
+        if held {
             contacts = self.compute_contacts(q, &final_wrist);
         }
         self.link_penetration_m = penetration;
@@ -1126,6 +1111,41 @@ impl SimWorld {
     pub fn noise(&mut self) -> f64 {
         standard_normal(&mut self.rng)
     }
+}
+
+/// Holds back the motion that goes too deep: with the hand at `q` and the wrist at `wrist`,
+/// `measure` gives what `too_deep(measured, slot)` judges for slots `0..slots` (the first four
+/// the fingers, `Finger::ALL` order); each finger too deep goes back to `previous_q`, and if
+/// any slot is still too deep the wrist goes back to `previous_wrist`. Answers the last
+/// measurement and whether anything was held back.
+fn hold_back<M>(
+    q: &mut JointVector,
+    previous_q: &JointVector,
+    wrist: &mut Isometry3<f64>,
+    previous_wrist: &Isometry3<f64>,
+    mut measure: impl FnMut(&JointVector, &Isometry3<f64>) -> M,
+    too_deep: impl Fn(&M, usize) -> bool,
+    slots: usize,
+) -> (M, bool) {
+    let measured = measure(q, wrist);
+    if !(0..slots).any(|slot| too_deep(&measured, slot)) {
+        return (measured, false);
+    }
+    for finger in Finger::ALL {
+        if too_deep(&measured, finger.index()) {
+            for (joint, spec) in JOINTS.iter().enumerate() {
+                if spec.finger == finger {
+                    q[joint] = previous_q[joint];
+                }
+            }
+        }
+    }
+    let mut measured = measure(q, wrist);
+    if (0..slots).any(|slot| too_deep(&measured, slot)) {
+        *wrist = *previous_wrist;
+        measured = measure(q, wrist);
+    }
+    (measured, true)
 }
 
 /// The bridge of `sheet` over the book's edge of `terrain`, if the sheet lies across it.
