@@ -266,4 +266,16 @@ impl SheetFootprint {
         let along_y = -self.sin_yaw * dx + self.cos_yaw * dy;
         along_x.abs() <= self.half_size_m[0] && along_y.abs() <= self.half_size_m[1]
     }
+
+    /// The sheet's four corners, world x, y, m.
+    pub fn corners_m(&self) -> [[f64; 2]; 4] {
+        let [half_x, half_y] = self.half_size_m;
+        [(-1.0, -1.0), (-1.0, 1.0), (1.0, -1.0), (1.0, 1.0)].map(|(side_x, side_y)| {
+            let (along_x, along_y) = (side_x * half_x, side_y * half_y);
+            [
+                self.centre_m[0] + self.cos_yaw * along_x - self.sin_yaw * along_y,
+                self.centre_m[1] + self.sin_yaw * along_x + self.cos_yaw * along_y,
+            ]
+        })
+    }
 }

@@ -320,8 +320,7 @@ impl SheetState {
 /// clamped at both sides (K = 0.5), `D` the bending stiffness per width of the bonded layers
 /// (one layer's times the cube of the layer count).
 pub fn buckling_resistance_n(sheet: &SheetSpec) -> f64 {
-    let layers = f64::from(sheet.layers);
-    let stiffness_n_mm = sheet.material.properties().bending_stiffness_n_mm * layers.powi(3);
+    let stiffness_n_mm = stack_bending_stiffness_n_mm(sheet);
     let effective_length_mm = 0.5 * FREE_LENGTH_MM;
     std::f64::consts::PI.powi(2) * stiffness_n_mm * DRAGGED_WIDTH_MM
         / (effective_length_mm * effective_length_mm)
@@ -345,10 +344,10 @@ fn stack_weight_n_m2(sheet: &SheetSpec) -> f64 {
     sheet.material.properties().areal_mass_g_m2 * 1e-3 * f64::from(sheet.layers) * GRAVITY_M_S2
 }
 
-/// Bending stiffness per width of the bonded stack, N m (one layer's times the cube of the
+/// Bending stiffness per width of the bonded stack, N mm (one layer's times the cube of the
 /// layer count).
-fn stack_bending_stiffness_n_m(sheet: &SheetSpec) -> f64 {
-    sheet.material.properties().bending_stiffness_n_mm * 1e-3 * f64::from(sheet.layers).powi(3)
+fn stack_bending_stiffness_n_mm(sheet: &SheetSpec) -> f64 {
+    sheet.material.properties().bending_stiffness_n_mm * f64::from(sheet.layers).powi(3)
 }
 
 /// Amplitude of the fold a strip of the free length forms when compressed by `compression_m`
@@ -406,7 +405,7 @@ pub struct SheetBridge {
 impl SheetBridge {
     /// The bridge of `sheet` over a step of `height_m`.
     pub fn new(sheet: &SheetSpec, height_m: f64) -> Self {
-        let length_m = (24.0 * stack_bending_stiffness_n_m(sheet) * height_m
+        let length_m = (24.0 * (stack_bending_stiffness_n_mm(sheet) * 1e-3) * height_m
             / stack_weight_n_m2(sheet))
         .powf(0.25);
         Self { height_m, length_m }

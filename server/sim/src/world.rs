@@ -978,24 +978,22 @@ impl SimWorld {
         indentation_mm: &[f64; 4],
     ) -> f64 {
         let held = |members: &[Finger]| {
-            let touching: Vec<&Finger> = members
-                .iter()
-                .filter(|f| indentation_mm[f.index()] > 0.0)
-                .collect();
-            let chosen: Vec<&Finger> = if touching.is_empty() {
-                members.iter().collect()
-            } else {
-                touching.clone()
+            let any_touching = members.iter().any(|f| indentation_mm[f.index()] > 0.0);
+            // The touching domes hold the sheet; with none touching, the side's domes mark
+            // where it lies.
+            let chosen = || {
+                members
+                    .iter()
+                    .filter(move |f| !any_touching || indentation_mm[f.index()] > 0.0)
             };
-            let xy = chosen
-                .iter()
+            let xy = chosen()
                 .map(|f| centres_m[f.index()].coords.xy())
                 .sum::<Vector2<f64>>()
-                / chosen.len() as f64;
-            let z = if touching.is_empty() {
-                self.sheet_rest_height_m(xy.x, xy.y)
-            } else {
+                / chosen().count() as f64;
+            let z = if any_touching {
                 self.terrain.height_m(xy.x, xy.y)
+            } else {
+                self.sheet_rest_height_m(xy.x, xy.y)
             };
             Point3::new(xy.x, xy.y, z)
         };
@@ -1150,21 +1148,12 @@ fn hold_back<M>(
 
 /// The bridge of `sheet` over the book's edge of `terrain`, if the sheet lies across it.
 fn sheet_bridge(terrain: &Terrain, sheet: &SheetSpec) -> Option<SheetBridge> {
-    let (sin_yaw, cos_yaw) = sheet.yaw_deg.to_radians().sin_cos();
-    let [half_x, half_y] = sheet.size_m.map(|side| 0.5 * side);
-    let mut past_edge_m = [(-1.0, -1.0), (-1.0, 1.0), (1.0, -1.0), (1.0, 1.0)]
-        .into_iter()
-        .filter_map(|(sx, sy)| {
-            let (along_x, along_y) = (sx * half_x, sy * half_y);
-            let x = sheet.centre_m[0] + cos_yaw * along_x - sin_yaw * along_y;
-            let y = sheet.centre_m[1] + sin_yaw * along_x + cos_yaw * along_y;
-            terrain.book_edge_distance_m(x, y)
-        });
-    let (mut on_book, mut off_book) = (false, false);
-    for distance in past_edge_m.by_ref() {
-        on_book |= distance > 0.0;
-        off_book |= distance < 0.0;
-    }
+    let past_edge_m = sheet
+        .footprint()
+        .corners_m()
+        .map(|[x, y]| terrain.book_edge_distance_m(x, y));
+    let on_book = past_edge_m.iter().flatten().any(|&distance| distance > 0.0);
+    let off_book = past_edge_m.iter().flatten().any(|&distance| distance < 0.0);
     (on_book && off_book).then(|| SheetBridge::new(sheet, BOOK_HEIGHT_M))
 }
 
