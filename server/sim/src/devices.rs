@@ -624,7 +624,7 @@ fn terrain_field(
             _ => depth_mm,
         }
     };
-    optics.indentation_field_where(&may_press, &field, out);
+    optics.indentation_field_where(may_press, field, out);
 }
 
 /// Merges two fields sorted by pixel, keeping the deeper indentation where both press.

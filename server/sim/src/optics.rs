@@ -454,7 +454,7 @@ impl SensorOptics {
         indentation_mm: IndentationField<'_>,
         out: &mut Vec<(u32, f32)>,
     ) {
-        self.indentation_field_where(&|_, _| true, indentation_mm, out);
+        self.indentation_field_where(|_, _| true, indentation_mm, out);
     }
 
     /// As [`Self::indentation_field`], skipping the dome pixels of every run whose bounding
@@ -462,8 +462,8 @@ impl SensorOptics {
     /// patch of the dome, and a sphere test spares the rest its per-pixel evaluation.
     pub fn indentation_field_where(
         &self,
-        may_press: &dyn Fn(&Point3<f64>, f64) -> bool,
-        indentation_mm: IndentationField<'_>,
+        may_press: impl Fn(&Point3<f64>, f64) -> bool,
+        indentation_mm: impl Fn(&Point3<f64>, &Vector3<f64>) -> f64,
         out: &mut Vec<(u32, f32)>,
     ) {
         for (run, bounds) in self

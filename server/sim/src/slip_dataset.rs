@@ -33,20 +33,45 @@ pub fn downsample(
     let x0 = width.saturating_sub(out_width * factor_x) / 2;
     let y0 = height.saturating_sub(out_height * factor_y) / 2;
     let area = (factor_x * factor_y) as u32;
-    // Column sums of a block row first (a loop the compiler vectorises), then the blocks'.
     let line_width = out_width * factor_x;
-    let mut columns = vec![0u32; line_width];
-    for out_row in 0..out_height {
-        columns.iter_mut().for_each(|sum| *sum = 0);
-        for row in 0..factor_y {
+    let block_rows = |out_row: usize| {
+        (0..factor_y).map(move |row| {
             let start = (y0 + out_row * factor_y + row) * width + x0;
-            let line = &frame[start..start + line_width];
+            &frame[start..start + line_width]
+        })
+    };
+    // Sixteen-bit column sums hold up to 257 rows of 255 and take twice the lanes.
+    if factor_y * usize::from(u8::MAX) <= usize::from(u16::MAX) {
+        block_means::<u16, _>(out_height, line_width, factor_x, area, block_rows, out);
+    } else {
+        block_means::<u32, _>(out_height, line_width, factor_x, area, block_rows, out);
+    }
+}
+
+/// The rounded means of `factor_x`-wide blocks of the rows each output row's `block_rows`
+/// gives, appended to `out`: column sums over a block row first (a loop the compiler
+/// vectorises, in `Sum`), then the blocks'.
+fn block_means<'a, Sum, Rows>(
+    out_height: usize,
+    line_width: usize,
+    factor_x: usize,
+    area: u32,
+    block_rows: impl Fn(usize) -> Rows,
+    out: &mut Vec<u8>,
+) where
+    Sum: Copy + Default + From<u8> + std::ops::AddAssign + Into<u32>,
+    Rows: Iterator<Item = &'a [u8]>,
+{
+    let mut columns = vec![Sum::default(); line_width];
+    for out_row in 0..out_height {
+        columns.iter_mut().for_each(|sum| *sum = Sum::default());
+        for line in block_rows(out_row) {
             for (sum, &value) in columns.iter_mut().zip(line) {
-                *sum += u32::from(value);
+                *sum += Sum::from(value);
             }
         }
         out.extend(columns.chunks_exact(factor_x).map(|block| {
-            let sum: u32 = block.iter().sum();
+            let sum: u32 = block.iter().map(|&sum| sum.into()).sum();
             ((sum + area / 2) / area) as u8
         }));
     }
@@ -493,6 +518,12 @@ mod tests {
         assert_eq!(out[127], 127);
         downsample(&frame[1..], 640, 480, 128, 96, &mut out);
         assert!(out.is_empty());
+        // Blocks taller than 16-bit sums hold (480 rows of 255): no overflow.
+        let bright = vec![u8::MAX; 640 * 480];
+        downsample(&bright, 640, 480, 2, 1, &mut out);
+        assert_eq!(out, [u8::MAX; 2]);
+        downsample(&bright, 640, 480, 160, 120, &mut out);
+        assert!(out.iter().all(|&mean| mean == u8::MAX));
     }
 
     #[test]

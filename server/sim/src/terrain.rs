@@ -10,8 +10,10 @@ pub const SPLINE_SPACING_M: f64 = 0.05;
 /// Highest control point of the random terrain, metres (the paper: heights in [0, 3] cm).
 pub const SPLINE_MAX_HEIGHT_M: f64 = 0.03;
 const SPLINE_POINTS_PER_SIDE: usize = 13;
-/// Sub-cells per spline cell side in the table of height bounds (5 mm sub-cells).
-const BOUND_SUBCELLS_PER_CELL: usize = 10;
+/// Sub-cells per spline cell side in the table of height bounds (2.5 mm sub-cells: about
+/// the radius of a dome's pressed patch, so that few of a touching dome's points clear of
+/// the surface escape the bound).
+const BOUND_SUBCELLS_PER_CELL: usize = 20;
 /// Sub-cells per side of the whole spline terrain's table of height bounds.
 const BOUND_SUBCELLS_PER_SIDE: usize = (SPLINE_POINTS_PER_SIDE - 1) * BOUND_SUBCELLS_PER_CELL;
 /// Margin added to each sub-cell's bound against rounding, metres (a nanometre).
@@ -87,8 +89,11 @@ pub struct Terrain {
     slope: f64,
     /// The book edge's unit normal towards the book, world x-y (book terrains only).
     book_normal: [f64; 2],
-    spline_heights_m: Vec<f64>,
-    /// Upper bound of the spline's height over each 5 mm sub-cell, metres, row-major in
+    /// The 4 x 4 control heights each spline cell's patch blends, metres, row-major in
+    /// (y, x) by cell and within a cell (spline terrains only): gathered once, so that a
+    /// height query reads one contiguous patch.
+    spline_patches_m: Vec<[f64; 16]>,
+    /// Upper bound of the spline's height over each 2.5 mm sub-cell, metres, row-major in
     /// (y, x) (spline terrains only).
     spline_bounds_m: Vec<f64>,
 }
@@ -116,16 +121,18 @@ impl Terrain {
             }
             _ => [1.0, 0.0],
         };
-        let spline_bounds_m = if spline_heights_m.is_empty() {
-            Vec::new()
+        let (spline_patches_m, spline_bounds_m) = if spline_heights_m.is_empty() {
+            (Vec::new(), Vec::new())
         } else {
-            spline_height_bounds_m(&spline_heights_m)
+            let patches = spline_patches_m(&spline_heights_m);
+            let bounds = spline_height_bounds_m(&patches);
+            (patches, bounds)
         };
         Self {
             spec,
             slope,
             book_normal,
-            spline_heights_m,
+            spline_patches_m,
             spline_bounds_m,
         }
     }
@@ -153,7 +160,7 @@ impl Terrain {
 
     /// The highest point of the terrain within `radius_m` of world (x, y), metres (or higher).
     /// Used to skip contact work for points that are clearly in the air: on a spline terrain
-    /// the bound of the 5 mm sub-cells the square about (x, y) overlaps.
+    /// the bound of the 2.5 mm sub-cells the square about (x, y) overlaps.
     pub fn max_height_near_m(&self, x_m: f64, y_m: f64, radius_m: f64) -> f64 {
         match self.spec {
             TerrainSpec::Spline { .. } => self.spline_bound_near_m(x_m, y_m, radius_m),
@@ -184,22 +191,24 @@ impl Terrain {
     /// metres. Outside the control grid the spline holds its edge values (its coordinates
     /// clamp), so the square is clamped to the grid as well.
     fn spline_bound_near_m(&self, x_m: f64, y_m: f64, radius_m: f64) -> f64 {
-        let subcells = |centre_m: f64| {
-            let grid = |at_m: f64| {
-                let cells = (grid_coordinate(at_m) * BOUND_SUBCELLS_PER_CELL as f64)
-                    .clamp(0.0, (BOUND_SUBCELLS_PER_SIDE - 1) as f64);
-                cells as usize
-            };
-            grid(centre_m - radius_m)..=grid(centre_m + radius_m)
+        let grid = |at_m: f64| {
+            let cells = (grid_coordinate(at_m) * BOUND_SUBCELLS_PER_CELL as f64)
+                .clamp(0.0, (BOUND_SUBCELLS_PER_SIDE - 1) as f64);
+            cells as usize
         };
-        let columns = subcells(x_m);
-        subcells(y_m)
-            .flat_map(|row| {
-                let start = row * BOUND_SUBCELLS_PER_SIDE;
-                &self.spline_bounds_m[start + columns.start()..=start + columns.end()]
-            })
-            .copied()
-            .fold(f64::NEG_INFINITY, f64::max)
+        if radius_m == 0.0 {
+            // A point: its one sub-cell (the dome's pixels ask this, one by one).
+            return self.spline_bounds_m[grid(y_m) * BOUND_SUBCELLS_PER_SIDE + grid(x_m)];
+        }
+        let (first_column, last_column) = (grid(x_m - radius_m), grid(x_m + radius_m));
+        let mut highest_m = f64::NEG_INFINITY;
+        for row in grid(y_m - radius_m)..=grid(y_m + radius_m) {
+            let start = row * BOUND_SUBCELLS_PER_SIDE;
+            for &bound_m in &self.spline_bounds_m[start + first_column..=start + last_column] {
+                highest_m = highest_m.max(bound_m);
+            }
+        }
+        highest_m
     }
 
     /// Signed distance of world (x, y) past the book's near edge towards the book, metres
@@ -225,12 +234,11 @@ impl Terrain {
         let (iy, ty) = split_cell(gy);
         let wx = catmull_rom_weights(tx);
         let wy = catmull_rom_weights(ty);
-        let (columns, rows) = (control_indices(ix), control_indices(iy));
+        let patch = &self.spline_patches_m[iy * (SPLINE_POINTS_PER_SIDE - 1) + ix];
         let mut height = 0.0;
-        for (y_index, weight_y) in rows.iter().zip(&wy) {
-            let row = &self.spline_heights_m[y_index * SPLINE_POINTS_PER_SIDE..];
-            for (&x_index, weight_x) in columns.iter().zip(&wx) {
-                height += weight_x * weight_y * row[x_index];
+        for (row, weight_y) in patch.chunks_exact(4).zip(&wy) {
+            for (control_m, weight_x) in row.iter().zip(&wx) {
+                height += weight_x * weight_y * control_m;
             }
         }
         height
@@ -284,10 +292,24 @@ fn catmull_rom_bernstein(t0: f64, t1: f64) -> [[f64; 4]; 4] {
     })
 }
 
-/// An upper bound of the spline's height over each sub-cell: the largest of the bicubic
-/// patch's Bernstein coefficients there (a Bernstein polynomial lies within the hull of its
-/// coefficients), plus [`BOUND_MARGIN_M`].
-fn spline_height_bounds_m(heights_m: &[f64]) -> Vec<f64> {
+/// The 4 x 4 control heights of each cell's Catmull-Rom patch (the grid's edge points
+/// repeated past it), cells row-major in (y, x).
+fn spline_patches_m(heights_m: &[f64]) -> Vec<[f64; 16]> {
+    let cells = SPLINE_POINTS_PER_SIDE - 1;
+    (0..cells * cells)
+        .map(|cell| {
+            let (columns, rows) = (control_indices(cell % cells), control_indices(cell / cells));
+            std::array::from_fn(|k| {
+                heights_m[rows[k / 4] * SPLINE_POINTS_PER_SIDE + columns[k % 4]]
+            })
+        })
+        .collect()
+}
+
+/// An upper bound of the spline's height over each sub-cell of the cells' `patches_m`: the
+/// largest of the bicubic patch's Bernstein coefficients there (a Bernstein polynomial lies
+/// within the hull of its coefficients), plus [`BOUND_MARGIN_M`].
+fn spline_height_bounds_m(patches_m: &[[f64; 16]]) -> Vec<f64> {
     let step = 1.0 / BOUND_SUBCELLS_PER_CELL as f64;
     let pieces: Vec<[[f64; 4]; 4]> = (0..BOUND_SUBCELLS_PER_CELL)
         .map(|i| catmull_rom_bernstein(i as f64 * step, (i + 1) as f64 * step))
@@ -295,9 +317,9 @@ fn spline_height_bounds_m(heights_m: &[f64]) -> Vec<f64> {
     let mut bounds = vec![0.0; BOUND_SUBCELLS_PER_SIDE * BOUND_SUBCELLS_PER_SIDE];
     for cell_y in 0..SPLINE_POINTS_PER_SIDE - 1 {
         for cell_x in 0..SPLINE_POINTS_PER_SIDE - 1 {
-            let (columns, rows) = (control_indices(cell_x), control_indices(cell_y));
+            let patch = &patches_m[cell_y * (SPLINE_POINTS_PER_SIDE - 1) + cell_x];
             let control: [[f64; 4]; 4] =
-                rows.map(|y| columns.map(|x| heights_m[y * SPLINE_POINTS_PER_SIDE + x]));
+                std::array::from_fn(|row| std::array::from_fn(|column| patch[row * 4 + column]));
             for (sub_y, by) in pieces.iter().enumerate() {
                 // Rows of the patch's coefficients: by * control, one per Bernstein index in y.
                 let rows: [[f64; 4]; 4] = std::array::from_fn(|j| {
@@ -364,7 +386,9 @@ mod tests {
     fn spline_terrain_interpolates_its_control_points_and_is_continuous() {
         let terrain = Terrain::new(TerrainSpec::Spline { seed: 7 });
         let centre = SPLINE_POINTS_PER_SIDE / 2;
-        let control = terrain.spline_heights_m[centre * SPLINE_POINTS_PER_SIDE + centre];
+        // The cell whose corner is the centre point holds it second in its patch's second row.
+        let control =
+            terrain.spline_patches_m[centre * (SPLINE_POINTS_PER_SIDE - 1) + centre][4 + 1];
         assert!((terrain.height_m(0.0, 0.0) - control).abs() < 1e-12);
         let mut max_step = 0.0f64;
         let mut previous = terrain.height_m(-0.2, 0.03);
@@ -399,16 +423,16 @@ mod tests {
                 assert!(near >= height, "({x}, {y}) within 6 mm of its neighbour");
             }
         }
-        // Tight enough to skip the domes' points clear of the surface: the bound of a 5 mm
+        // Tight enough to skip the domes' points clear of the surface: the bound of a 2.5 mm
         // sub-cell lies within what the spline rises across it (the loose bound is 37.5 mm
         // everywhere).
         let mean_excess_m = total_excess_m / 90_000.0;
         assert!(
-            worst_excess_m < 0.006,
+            worst_excess_m < 0.003,
             "bound exceeds the height by {worst_excess_m} m"
         );
         assert!(
-            mean_excess_m < 0.0015,
+            mean_excess_m < 0.0006,
             "bound exceeds the height by {mean_excess_m} m on average"
         );
         assert_eq!(

@@ -728,7 +728,13 @@ impl SimWorld {
         surface_sensor_mm: &Point3<f64>,
     ) -> f64 {
         let world = world_from_sensor * Point3::from(surface_sensor_mm.coords * 1e-3);
-        ((self.surface_height_m(world.x, world.y) - world.z) * 1e3).max(0.0)
+        self.surface_indentation_mm(&world)
+    }
+
+    /// Indentation (mm) of the sheet/terrain surface at world point `world_m` (m): how far
+    /// below the surface it lies, 0 above it.
+    fn surface_indentation_mm(&self, world_m: &Point3<f64>) -> f64 {
+        ((self.surface_height_m(world_m.x, world_m.y) - world_m.z) * 1e3).max(0.0)
     }
 
     /// Integrates the world up to `target` in fixed physics steps.
@@ -1055,6 +1061,7 @@ impl SimWorld {
                     .matrix()
                     .row(2)
                     * 1e-3;
+                let thickness_m = self.sheet.thickness_m();
                 self.dome
                     .points_sensor_mm
                     .iter()
@@ -1063,7 +1070,16 @@ impl SimWorld {
                     .fold(
                         (0.0_f64, Vector3::zeros()),
                         |(deepest_mm, sum), (point, normal)| {
-                            let depth_mm = self.terrain_indentation_mm(&world_from_sensor, point);
+                            let world = world_from_sensor * Point3::from(point.coords * 1e-3);
+                            // Above the surface's bound where it lies: not pressed, and no
+                            // spline to evaluate.
+                            if world.z
+                                > self.terrain.max_height_near_m(world.x, world.y, 0.0)
+                                    + thickness_m
+                            {
+                                return (deepest_mm, sum);
+                            }
+                            let depth_mm = self.surface_indentation_mm(&world);
                             (deepest_mm.max(depth_mm), sum + normal * depth_mm)
                         },
                     )
