@@ -630,6 +630,9 @@ fn run_slices(
     std::thread::scope(|scope| {
         for _ in 0..workers {
             scope.spawn(|| {
+                // Built on the worker's first slice and kept for the rest: every trial
+                // restarts the world on its own scene, so a lab serves any cell.
+                let mut bench: Option<TrialBench> = None;
                 while failure.lock().is_none() {
                     let position = next.fetch_add(1, Ordering::Relaxed);
                     let Some(slice) = slices.get(position) else {
@@ -638,7 +641,13 @@ fn run_slices(
                     let mut report = |counts: &TrialCounts, trial: &ExperimentTrial| {
                         report(position, counts, trial)
                     };
-                    if let Err(error) = run_slice(plan, slice, models, &hand, &mut report) {
+                    let outcome = match &mut bench {
+                        Some(bench) => Ok(bench),
+                        None => TrialBench::new(&plan.cells[slice.cell].nominal, &hand, plan)
+                            .map(|built| bench.insert(built)),
+                    }
+                    .and_then(|bench| run_slice(plan, slice, models, bench, &mut report));
+                    if let Err(error) = outcome {
                         failure.lock().get_or_insert(error);
                     }
                 }
@@ -648,26 +657,40 @@ fn run_slices(
     failure.into_inner().map_or(Ok(()), Err)
 }
 
-/// Runs the trials of `slice` on a private world of its own, reporting the slice's counts
-/// and the trial after each trial. Each trial starts on a world restarted for it on its scene
+/// A private lab and its sensing, on which a worker runs trial after trial.
+struct TrialBench {
+    lab: SimLab,
+    sensing: LabSensing,
+}
+
+impl TrialBench {
+    /// A lab first set on `scene`, modelling `plan`'s errors and sensing through its chain.
+    fn new(scene: &Scene, hand: &Arc<UrdfHand>, plan: &Plan) -> ServiceResult<Self> {
+        let lab = private_lab(scene, hand, plan.errors);
+        let sensing = LabSensing::new(plan.sensing, &lab)?;
+        Ok(Self { lab, sensing })
+    }
+}
+
+/// Runs the trials of `slice` on `bench`'s private world, reporting the slice's counts and
+/// the trial after each trial. Each trial starts on a world restarted for it on its scene
 /// (`SharedWorld::restart_for_trial`) with a controller seeded by its seed, so that its
-/// outcome is the same whichever slice, thread or machine runs it.
+/// outcome is the same whichever slice, thread or machine runs it, and whatever ran on the
+/// bench before.
 fn run_slice(
     plan: &Plan,
     slice: &Slice,
     models: &TrialModels,
-    hand: &Arc<UrdfHand>,
+    bench: &mut TrialBench,
     report: &mut dyn FnMut(&TrialCounts, &ExperimentTrial),
 ) -> ServiceResult<()> {
     let cell = &plan.cells[slice.cell];
-    let lab = private_lab(&cell.nominal, hand, plan.errors);
-    let mut sensing = LabSensing::new(plan.sensing, &lab)?;
     let mut counts = TrialCounts::default();
     for trial in slice.trials.clone() {
         let (seed, scene) = plan.trial(cell, trial);
         let outcome = run_trial(
-            &lab,
-            &mut sensing,
+            &bench.lab,
+            &mut bench.sensing,
             cell.mode,
             &plan.settings,
             models,
@@ -960,6 +983,35 @@ mod tests {
             ..request
         });
         assert_eq!(fixed.trial(cell, 1).1, cell.nominal);
+    }
+
+    #[test]
+    fn a_worker_runs_a_cell_on_the_lab_it_kept_as_on_a_fresh_one() {
+        // Two cells on one worker: the second runs on the lab and sensing chain built for
+        // the first (cloth), and must give what a fresh lab gives.
+        let request = ExperimentRequest {
+            controllers: Some(vec![GraspMode::OpenLoop]),
+            materials: Some(vec![Material::Cloth, Material::Paper]),
+            terrains: Some(vec![TerrainSpec::Slope { angle_deg: 10.0 }]),
+            trials_per_cell: Some(1),
+            ..ExperimentRequest::default()
+        };
+        let plan = plan_of(&request);
+        assert_eq!(plan.sensing, Sensing::Pipeline);
+        let slices = shard_slices(&plan.cells, plan.trials, Shard::WHOLE);
+        let models = crate::load_trial_models().unwrap();
+        let run = |slices: &[Slice]| {
+            let trials = Mutex::new(Vec::new());
+            let keep = |_: usize, _: &TrialCounts, trial: &ExperimentTrial| {
+                trials.lock().push(trial.clone());
+            };
+            run_slices(&plan, slices, &models, Some(1), &keep).unwrap();
+            trials.into_inner()
+        };
+        let kept = run(&slices);
+        assert_eq!(kept.len(), 2);
+        assert!(kept[1].lifted_mm > 0.0, "{:?}", kept[1]);
+        assert_eq!(run(&slices[1..]), kept[1..], "paper after cloth, as on its own");
     }
 
     /// The plan of `request` with the committed models' kinematics.
