@@ -1011,7 +1011,11 @@ mod tests {
         let kept = run(&slices);
         assert_eq!(kept.len(), 2);
         assert!(kept[1].lifted_mm > 0.0, "{:?}", kept[1]);
-        assert_eq!(run(&slices[1..]), kept[1..], "paper after cloth, as on its own");
+        assert_eq!(
+            run(&slices[1..]),
+            kept[1..],
+            "paper after cloth, as on its own"
+        );
     }
 
     /// The plan of `request` with the committed models' kinematics.
