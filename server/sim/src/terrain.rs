@@ -10,12 +10,14 @@ pub const SPLINE_SPACING_M: f64 = 0.05;
 /// Highest control point of the random terrain, metres (the paper: heights in [0, 3] cm).
 pub const SPLINE_MAX_HEIGHT_M: f64 = 0.03;
 const SPLINE_POINTS_PER_SIDE: usize = 13;
+/// Cells (patches between four control points) per side of the random terrain.
+const SPLINE_CELLS_PER_SIDE: usize = SPLINE_POINTS_PER_SIDE - 1;
 /// Sub-cells per spline cell side in the table of height bounds (2.5 mm sub-cells: about
 /// the radius of a dome's pressed patch, so that few of a touching dome's points clear of
 /// the surface escape the bound).
 const BOUND_SUBCELLS_PER_CELL: usize = 20;
 /// Sub-cells per side of the whole spline terrain's table of height bounds.
-const BOUND_SUBCELLS_PER_SIDE: usize = (SPLINE_POINTS_PER_SIDE - 1) * BOUND_SUBCELLS_PER_CELL;
+const BOUND_SUBCELLS_PER_SIDE: usize = SPLINE_CELLS_PER_SIDE * BOUND_SUBCELLS_PER_CELL;
 /// Margin added to each sub-cell's bound against rounding, metres (a nanometre).
 const BOUND_MARGIN_M: f64 = 1e-9;
 
@@ -89,10 +91,10 @@ pub struct Terrain {
     slope: f64,
     /// The book edge's unit normal towards the book, world x-y (book terrains only).
     book_normal: [f64; 2],
-    /// The 4 x 4 control heights each spline cell's patch blends, metres, row-major in
-    /// (y, x) by cell and within a cell (spline terrains only): gathered once, so that a
-    /// height query reads one contiguous patch.
-    spline_patches_m: Vec<[f64; 16]>,
+    /// The 4 x 4 control heights each spline cell's patch blends, metres, `[row][column]`,
+    /// cells row-major in (y, x) (spline terrains only): gathered once, so that a height
+    /// query reads one contiguous patch.
+    spline_patches_m: Vec<[[f64; 4]; 4]>,
     /// Upper bound of the spline's height over each 2.5 mm sub-cell, metres, row-major in
     /// (y, x) (spline terrains only).
     spline_bounds_m: Vec<f64>,
@@ -234,9 +236,9 @@ impl Terrain {
         let (iy, ty) = split_cell(gy);
         let wx = catmull_rom_weights(tx);
         let wy = catmull_rom_weights(ty);
-        let patch = &self.spline_patches_m[iy * (SPLINE_POINTS_PER_SIDE - 1) + ix];
+        let patch = &self.spline_patches_m[iy * SPLINE_CELLS_PER_SIDE + ix];
         let mut height = 0.0;
-        for (row, weight_y) in patch.chunks_exact(4).zip(&wy) {
+        for (row, weight_y) in patch.iter().zip(&wy) {
             for (control_m, weight_x) in row.iter().zip(&wx) {
                 height += weight_x * weight_y * control_m;
             }
@@ -294,14 +296,12 @@ fn catmull_rom_bernstein(t0: f64, t1: f64) -> [[f64; 4]; 4] {
 
 /// The 4 x 4 control heights of each cell's Catmull-Rom patch (the grid's edge points
 /// repeated past it), cells row-major in (y, x).
-fn spline_patches_m(heights_m: &[f64]) -> Vec<[f64; 16]> {
-    let cells = SPLINE_POINTS_PER_SIDE - 1;
-    (0..cells * cells)
+fn spline_patches_m(heights_m: &[f64]) -> Vec<[[f64; 4]; 4]> {
+    (0..SPLINE_CELLS_PER_SIDE * SPLINE_CELLS_PER_SIDE)
         .map(|cell| {
-            let (columns, rows) = (control_indices(cell % cells), control_indices(cell / cells));
-            std::array::from_fn(|k| {
-                heights_m[rows[k / 4] * SPLINE_POINTS_PER_SIDE + columns[k % 4]]
-            })
+            let columns = control_indices(cell % SPLINE_CELLS_PER_SIDE);
+            let rows = control_indices(cell / SPLINE_CELLS_PER_SIDE);
+            rows.map(|y| columns.map(|x| heights_m[y * SPLINE_POINTS_PER_SIDE + x]))
         })
         .collect()
 }
@@ -309,17 +309,15 @@ fn spline_patches_m(heights_m: &[f64]) -> Vec<[f64; 16]> {
 /// An upper bound of the spline's height over each sub-cell of the cells' `patches_m`: the
 /// largest of the bicubic patch's Bernstein coefficients there (a Bernstein polynomial lies
 /// within the hull of its coefficients), plus [`BOUND_MARGIN_M`].
-fn spline_height_bounds_m(patches_m: &[[f64; 16]]) -> Vec<f64> {
+fn spline_height_bounds_m(patches_m: &[[[f64; 4]; 4]]) -> Vec<f64> {
     let step = 1.0 / BOUND_SUBCELLS_PER_CELL as f64;
     let pieces: Vec<[[f64; 4]; 4]> = (0..BOUND_SUBCELLS_PER_CELL)
         .map(|i| catmull_rom_bernstein(i as f64 * step, (i + 1) as f64 * step))
         .collect();
     let mut bounds = vec![0.0; BOUND_SUBCELLS_PER_SIDE * BOUND_SUBCELLS_PER_SIDE];
-    for cell_y in 0..SPLINE_POINTS_PER_SIDE - 1 {
-        for cell_x in 0..SPLINE_POINTS_PER_SIDE - 1 {
-            let patch = &patches_m[cell_y * (SPLINE_POINTS_PER_SIDE - 1) + cell_x];
-            let control: [[f64; 4]; 4] =
-                std::array::from_fn(|row| std::array::from_fn(|column| patch[row * 4 + column]));
+    for cell_y in 0..SPLINE_CELLS_PER_SIDE {
+        for cell_x in 0..SPLINE_CELLS_PER_SIDE {
+            let control = &patches_m[cell_y * SPLINE_CELLS_PER_SIDE + cell_x];
             for (sub_y, by) in pieces.iter().enumerate() {
                 // Rows of the patch's coefficients: by * control, one per Bernstein index in y.
                 let rows: [[f64; 4]; 4] = std::array::from_fn(|j| {
@@ -387,8 +385,7 @@ mod tests {
         let terrain = Terrain::new(TerrainSpec::Spline { seed: 7 });
         let centre = SPLINE_POINTS_PER_SIDE / 2;
         // The cell whose corner is the centre point holds it second in its patch's second row.
-        let control =
-            terrain.spline_patches_m[centre * (SPLINE_POINTS_PER_SIDE - 1) + centre][4 + 1];
+        let control = terrain.spline_patches_m[centre * SPLINE_CELLS_PER_SIDE + centre][1][1];
         assert!((terrain.height_m(0.0, 0.0) - control).abs() < 1e-12);
         let mut max_step = 0.0f64;
         let mut previous = terrain.height_m(-0.2, 0.03);
