@@ -7,6 +7,7 @@ use pptac_calibration::file::DEFAULT_FORCE_N_PER_MM;
 use pptac_devices::{Arm, Finger, HandBus, LabClock, TactileCamera};
 use pptac_sim::{READY_POSE_RAD, SimLab, UrdfHand, rtac_intrinsics};
 
+use crate::capture::CaptureThread;
 use crate::config::{ArmConfig, CameraConfig, HandConfig, LabConfig};
 use crate::control::LabDevices;
 use crate::slip_worker::SlipWorker;
@@ -98,6 +99,11 @@ pub fn build(config: &LabConfig) -> Result<Lab, BuildError> {
     };
     let mut cameras: Vec<Box<dyn TactileCamera>> = Vec::with_capacity(4);
     let mut sensor_models = Vec::with_capacity(4);
+    // A simulated camera renders its frame when asked for it: on a wall clock it is asked on
+    // a thread of its own, as a real camera's driver captures, so that rendering never takes
+    // the loop's tick (on a stepped clock lab time waits for the tick, which reads it).
+    let mut capture =
+        (!clock.is_stepped()).then(|| CaptureThread::new(clock.clone(), config.sim.camera_rate_hz));
     for (finger, camera) in Finger::ALL
         .into_iter()
         .zip(config.cameras.in_sensor_order())
@@ -108,7 +114,11 @@ pub fn build(config: &LabConfig) -> Result<Lab, BuildError> {
                 let model = sim_sensor_model(sim, finger)
                     .device(format!("camera {finger}"), "default sensor model")?;
                 sensor_models.push(Some(model));
-                cameras.push(Box::new(sim.camera(finger)));
+                let camera = Box::new(sim.camera(finger));
+                cameras.push(match capture.as_mut() {
+                    Some(capture) => Box::new(capture.add(camera)),
+                    None => camera,
+                });
             }
             CameraConfig::V4l2 { v4l2 } => {
                 let camera = pptac_v4l2::V4l2Camera::open(finger, v4l2, clock.clone()).device(
@@ -155,6 +165,11 @@ pub fn build(config: &LabConfig) -> Result<Lab, BuildError> {
                 sensor_models.push(Some(model));
             }
         }
+    }
+    if let Some(capture) = capture {
+        capture
+            .spawn()
+            .device("cameras", "the simulated cameras' capture thread")?;
     }
     Ok(Lab {
         devices: LabDevices {

@@ -3,6 +3,7 @@
 //! * [`config`]: the lab file, which picks each device's backend (a simulated twin or a real
 //!   driver) and the lab's parameters;
 //! * [`compose`]: opens the devices the lab file names;
+//! * [`capture`]: simulated cameras read on a thread of their own, as real drivers capture;
 //! * [`tactile`]: frames in, depth, normals, d_tac, force and contact out;
 //! * [`slip_worker`]: the slip network off the loop's thread;
 //! * [`sim_sensing`]: a simulated trial sensed through the same cameras, pipeline and slip
@@ -14,6 +15,7 @@
 //!
 //! Nothing here waits on a client, and nothing here knows about HTTP or the data folder.
 
+pub mod capture;
 pub mod compose;
 pub mod config;
 pub mod control;

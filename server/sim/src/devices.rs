@@ -547,8 +547,16 @@ impl TactileCamera for SimCamera {
         shared.advance_to(now);
         let captured_at = LabTime::from_secs_f64(frame_index as f64 / self.rate_hz);
         let slip = self.update_slip(&mut shared, captured_at);
-        self.update_field(&shared.world, &slip);
-        drop(shared);
+        // A touching dome's field takes milliseconds: it is computed on a copy of the world,
+        // so that the lock, which the hand and the arm wait on, is held only to step it.
+        if shared.world.contacts()[self.sensor.index()].max_indentation_mm > 0.0 {
+            let view = shared.world.clone();
+            drop(shared);
+            self.update_field(&view, &slip);
+        } else {
+            self.update_field(&shared.world, &slip);
+            drop(shared);
+        }
         let pixels = self.render(frame_index);
         self.last_frame_index = Some(frame_index);
         self.sequence += 1;

@@ -1,5 +1,7 @@
 //! Terrains under the sheet: the paper's four evaluation surfaces plus random spline terrain.
 
+use std::sync::Arc;
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -93,11 +95,12 @@ pub struct Terrain {
     book_normal: [f64; 2],
     /// The 4 x 4 control heights each spline cell's patch blends, metres, `[row][column]`,
     /// cells row-major in (y, x) (spline terrains only): gathered once, so that a height
-    /// query reads one contiguous patch.
-    spline_patches_m: Vec<[[f64; 4]; 4]>,
+    /// query reads one contiguous patch. Shared: a terrain is cloned with every view of the
+    /// world a camera renders.
+    spline_patches_m: Arc<[[[f64; 4]; 4]]>,
     /// Upper bound of the spline's height over each 2.5 mm sub-cell, metres, row-major in
     /// (y, x) (spline terrains only).
-    spline_bounds_m: Vec<f64>,
+    spline_bounds_m: Arc<[f64]>,
 }
 
 impl Terrain {
@@ -124,11 +127,11 @@ impl Terrain {
             _ => [1.0, 0.0],
         };
         let (spline_patches_m, spline_bounds_m) = if spline_heights_m.is_empty() {
-            (Vec::new(), Vec::new())
+            (Arc::from([]), Arc::from([]))
         } else {
             let patches = spline_patches_m(&spline_heights_m);
             let bounds = spline_height_bounds_m(&patches);
-            (patches, bounds)
+            (patches.into(), bounds.into())
         };
         Self {
             spec,

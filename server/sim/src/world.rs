@@ -291,7 +291,10 @@ pub struct DomeContact {
     pub force_direction_world: Vector3<f64>,
 }
 
-/// Everything the sim knows, advanced in fixed physics steps.
+/// Everything the sim knows, advanced in fixed physics steps. A clone is cheap (the terrain's
+/// tables and the dome's samples are shared): a camera renders from one, outside the lock
+/// its world is held under.
+#[derive(Clone)]
 pub struct SimWorld {
     time: LabTime,
     terrain: Terrain,
@@ -302,7 +305,7 @@ pub struct SimWorld {
     motor: MotorModel,
     arm_model: ArmModel,
     kinematics: Arc<dyn FingertipKinematics>,
-    dome: DomeSamples,
+    dome: Arc<DomeSamples>,
     errors: SimErrors,
     actuation: ActuationErrors,
     /// Where each link sits within its play about the horn, rad.
@@ -385,7 +388,7 @@ impl SimWorld {
             motor: MotorModel::default(),
             arm_model: ArmModel::default(),
             kinematics,
-            dome,
+            dome: Arc::new(dome),
             errors: SimErrors::default(),
             actuation,
             play_rad: [0.0; JOINT_COUNT],
