@@ -5,7 +5,7 @@
 // experiment's success rates are plotted.
 import assert from "node:assert/strict";
 import { test } from "node:test";
-import { api, pixelStats, screenshot, server, waitFor, withPage } from "./lib.mjs";
+import { api, pixelStats, readableSelector, screenshot, server, shownAsImage, waitFor, withPage } from "./lib.mjs";
 
 // The sensor this spec presses (the calibration spec uses "middle").
 const SENSOR = "index";
@@ -31,39 +31,45 @@ async function openConsole(page) {
 /** Pixel statistics of the 3D canvas as shown (a WebGL/WebGPU canvas has no 2D context to read,
  *  so its on-screen pixels go through a screenshot decoded by the page). */
 async function sceneStats(page) {
-  const png = await page.locator("#scene").screenshot();
-  await page.evaluate(async (base64) => {
-    let image = document.getElementById("probe-image");
-    if (!image) {
-      image = document.createElement("img");
-      image.id = "probe-image";
-      image.style.display = "none";
-      document.body.append(image);
-    }
-    image.src = `data:image/png;base64,${base64}`;
-    await image.decode();
-  }, png.toString("base64"));
-  return pixelStats(page, "#probe-image", { background: BACKGROUND }, 12);
+  return pixelStats(page, await shownAsImage(page, "#scene"), { background: BACKGROUND }, 12);
 }
 
-/** Keeps a copy of a 2D canvas's pixels in the page (for `changedPixels`). */
+/** The RGBA pixels of a canvas or image (`element`), read in the page. */
+function pixelsOf(element) {
+  let canvas = element;
+  if (element instanceof HTMLImageElement) {
+    canvas = document.createElement("canvas");
+    canvas.width = element.naturalWidth;
+    canvas.height = element.naturalHeight;
+    canvas.getContext("2d").drawImage(element, 0, 0);
+  }
+  return canvas.getContext("2d").getImageData(0, 0, canvas.width, canvas.height).data;
+}
+
+/** Keeps a copy of what a panel shows (for `changedPixels`; the panels paint in a worker,
+ *  so their pixels are read from a screenshot). */
 async function keepPixels(page, selector) {
-  await page.$eval(selector, (canvas) => {
-    canvas.keptPixels = canvas.getContext("2d").getImageData(0, 0, canvas.width, canvas.height).data;
-  });
+  const shown = await readableSelector(page, selector);
+  await page.$eval(shown, (element, pixelsOf) => {
+    window.keptPixels = window.keptPixels || {};
+    window.keptPixels[element.id] = new Function(`return (${pixelsOf})`)()(element);
+  }, pixelsOf.toString());
+  return shown;
 }
 
-/** Pixels of a 2D canvas that differ by more than 30 levels in a channel from `keepPixels`. */
+/** Pixels of what a panel shows that differ by more than 30 levels in a channel from `keepPixels`. */
 async function changedPixels(page, selector) {
-  return page.$eval(selector, (canvas) => {
-    const now = canvas.getContext("2d").getImageData(0, 0, canvas.width, canvas.height).data;
-    const kept = canvas.keptPixels;
+  const shown = await readableSelector(page, selector);
+  return page.$eval(shown, (element, pixelsOf) => {
+    const now = new Function(`return (${pixelsOf})`)()(element);
+    const kept = window.keptPixels[element.id];
+    if (!kept || kept.length !== now.length) return -1;
     let changed = 0;
     for (let i = 0; i < now.length; i += 4) {
       if (Math.abs(now[i] - kept[i]) > 30 || Math.abs(now[i + 1] - kept[i + 1]) > 30 || Math.abs(now[i + 2] - kept[i + 2]) > 30) changed++;
     }
     return changed;
-  });
+  }, pixelsOf.toString());
 }
 
 function assertSceneDrawn(stats, backend) {

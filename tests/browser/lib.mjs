@@ -110,6 +110,7 @@ export async function withPage(t, body, options = {}) {
  * `tolerance` of the colour } } for `colors = { name: [r, g, b] }`.
  */
 export async function pixelStats(page, selector, colors = {}, tolerance = 40) {
+  selector = await readableSelector(page, selector);
   return page.$eval(selector, (element, [colors, tolerance]) => {
     let canvas = element;
     if (element instanceof HTMLImageElement) {
@@ -137,6 +138,34 @@ export async function pixelStats(page, selector, colors = {}, tolerance = 40) {
     const lumaMean = sum / n;
     return { width, height, opaque, lumaMean, lumaStd: Math.sqrt(Math.max(0, sumSquares / n - lumaMean * lumaMean)), counts };
   }, [colors, tolerance]);
+}
+
+/**
+ * What `selector` shows on screen as a hidden <img> (a screenshot of the element), for a
+ * canvas the page cannot read through a 2D context: WebGL/WebGPU, or one handed to a worker
+ * (`data-offscreen`, the sensor panels). Answers the image's selector.
+ */
+export async function shownAsImage(page, selector) {
+  const png = await page.locator(selector).screenshot();
+  const id = `shown-${selector.replace(/[^A-Za-z0-9_-]/g, "_")}`;
+  await page.evaluate(async ([id, base64]) => {
+    let image = document.getElementById(id);
+    if (!image) {
+      image = document.createElement("img");
+      image.id = id;
+      image.style.display = "none";
+      document.body.append(image);
+    }
+    image.src = `data:image/png;base64,${base64}`;
+    await image.decode();
+  }, [id, png.toString("base64")]);
+  return `#${id}`;
+}
+
+/** `selector`, or the selector of what it shows when it is a canvas painted off the page. */
+export async function readableSelector(page, selector) {
+  const offscreen = await page.$eval(selector, (element) => element instanceof HTMLCanvasElement && element.dataset.offscreen === "true");
+  return offscreen ? shownAsImage(page, selector) : selector;
 }
 
 /** Polls `probe()` until `accept(value)` holds; returns the value, or throws after `timeoutMs`. */

@@ -1,7 +1,7 @@
-// The console's four sensor panels keep up with the map stream: the page asks /ws/maps for the
-// rate it can draw, paints the newest map of each sensor once per animation frame, and
-// measures its own capture-to-paint latency (web/app/src/map_paint.rs), published on
-// #sensors as data-map-stats. This spec prints the figures (it is also the benchmark of the
+// The console's four sensor panels keep up with the map stream: the panels' worker
+// (web/app/src/app/map_worker.rs) asks /ws/maps for the rate it can draw, paints the newest
+// map of each sensor once per animation frame, and measures its own capture-to-paint latency
+// (web/app/src/map_paint.rs), published on #sensors as data-map-stats. This spec prints the figures (it is also the benchmark of the
 // panels: PPTAC_MAP_BENCH_SECONDS=60 scripts/browser-tests.sh tests/browser/map_panels.spec.mjs)
 // and asserts what does not depend on the machine's speed: every panel keeps painting new maps
 // and the latency is measured. The rate against its 30 maps/s goal is a figure, not an
@@ -30,7 +30,12 @@ test("the four map panels keep painting the stream, with their rate and capture-
       const text = document.querySelector("#sensors")?.dataset.mapStats;
       return text && JSON.parse(text).painted.every((count) => count > 0);
     }, null, { timeout: 30_000 });
-    await page.waitForTimeout(2_000);
+    // Steady state: the page asks for less at first and more while it keeps up; wait (up
+    // to 15 s) until it asks for the rate it wants.
+    await page.waitForFunction(() => {
+      const stats = JSON.parse(document.querySelector("#sensors").dataset.mapStats);
+      return stats.rate_hz >= 40;
+    }, null, { timeout: 15_000 }).catch(() => {});
     const first = await mapStats(page);
     await page.waitForTimeout(SECONDS * 1_000);
     const last = await mapStats(page);
@@ -43,7 +48,9 @@ test("the four map panels keep painting the stream, with their rate and capture-
         SENSORS.map((name, i) => `${name} ${fps[i].toFixed(1)} fps`).join(", ") +
         `; maps replaced unpainted ${replaced.join("/")}; capture-to-paint over the last 10 s: ` +
         `p50 ${last.latency_p50_ms?.toFixed(1)} ms, p99 ${last.latency_p99_ms?.toFixed(1)} ms, ` +
-        `max ${last.latency_max_ms?.toFixed(1)} ms (${last.latency_samples} paints; goal >= ${GOAL_FPS} fps, p99 <= 50 ms)`,
+        `max ${last.latency_max_ms?.toFixed(1)} ms (${last.latency_samples} paints; goal >= ${GOAL_FPS} fps, p99 <= 50 ms); ` +
+        `of which the server (capture to send) p50 ${last.server_latency_p50_ms?.toFixed(1)} ms, p99 ${last.server_latency_p99_ms?.toFixed(1)} ms; ` +
+        `asking ${first.rate_hz} Hz at the start, ${last.rate_hz} Hz at the end`,
     );
     for (const [i, name] of SENSORS.entries()) {
       assert.ok(last.painted[i] > first.painted[i], `${name}: no map painted in ${seconds.toFixed(1)} s`);

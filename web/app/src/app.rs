@@ -4,7 +4,6 @@
 use std::cell::RefCell;
 use std::rc::Rc;
 
-use pptac_protocol::maps::MapMessage;
 use pptac_protocol::{DeviceStatus, ErrorBody, LabEvent, LabEventKind, LabSnapshot, WsMessage};
 use pptac_render::{GpuScene, OrbitCamera, SENSOR_NAMES, SceneBuilder, SceneState, wgpu};
 use serde_json::Value;
@@ -12,13 +11,15 @@ use wasm_bindgen::JsCast;
 use wasm_bindgen::prelude::*;
 use web_sys::{
     CanvasRenderingContext2d, Document, Element, HtmlCanvasElement, HtmlElement, HtmlImageElement,
-    HtmlInputElement, HtmlSelectElement, MessageEvent, WebSocket,
+    HtmlInputElement, HtmlSelectElement, MessageEvent, WebSocket, Worker, WorkerOptions,
+    WorkerType,
 };
 
-use crate::map_paint::{MapRate, PaintStats, PendingMaps};
 use crate::protocol::{self, with_unit};
+use map_worker::{ToPage, ToWorker};
 
 mod experiments_page;
+mod map_worker;
 
 /// Force shown as a full bar, N.
 const FULL_SCALE_FORCE_N: f64 = 5.0;
@@ -33,14 +34,20 @@ const SCENE_MIN_INTERVAL_MS: f64 = 50.0;
 /// at least d / share (on a software rasteriser a draw costs tens of milliseconds, and the
 /// map panels must not wait for it).
 const SCENE_TIME_SHARE: f64 = 0.2;
-/// How often the panels' paint statistics are published on `#sensors`, ms.
-const STATS_EVERY_MS: f64 = 1000.0;
+/// Share of the canvas's pixels the 3D view draws on a software rasteriser (SwiftShader,
+/// llvmpipe: every pixel costs a CPU that the lab and the map panels share), per side.
+const SOFTWARE_SCENE_SCALE: f64 = 0.5;
+/// Least time between two draws of the 3D view on a software rasteriser, ms (its cost there
+/// is on the rasteriser's threads, not the page's, so the page cannot measure it).
+const SOFTWARE_SCENE_MIN_INTERVAL_MS: f64 = 100.0;
 
 struct Gpu {
     surface: wgpu::Surface<'static>,
     config: wgpu::SurfaceConfiguration,
     scene: GpuScene,
     backend: String,
+    /// Whether the adapter rasterises on the CPU (SwiftShader, llvmpipe).
+    software: bool,
 }
 
 #[derive(Default)]
@@ -56,22 +63,15 @@ struct App {
     slips: Vec<(f64, usize, String)>,
     grasp_phases: Vec<(f64, String)>,
     events_seen: usize,
-    maps_received: [u64; 4],
-    map_rate_window: [(f64, u64); 4],
-    /// The newest unpainted map per sensor (painted at the next animation frame).
-    pending_maps: PendingMaps<MapMessage>,
-    /// Capture-to-paint latency and paint counts of the map panels.
-    paint_stats: PaintStats,
-    /// The map rate asked for, adapted to what the panels paint in time (`None` before the
-    /// map stream first connects).
-    map_rate: Option<MapRate>,
     last_scene_draw_ms: f64,
     /// How long the last draw of the 3D view took on the page's thread, ms.
     scene_draw_cost_ms: f64,
-    last_stats_ms: f64,
+    /// The device list as last put into the page.
+    devices_html: String,
     drag: Option<(f64, f64)>,
     socket: Option<WebSocket>,
-    map_socket: Option<WebSocket>,
+    /// The sensor panels' worker (map stream and panel canvases, `app/map_worker.rs`).
+    map_worker: Option<Worker>,
 }
 
 type Shared = Rc<RefCell<App>>;
@@ -98,14 +98,21 @@ fn canvas_2d(id: &str) -> Option<(HtmlCanvasElement, CanvasRenderingContext2d)> 
     Some((canvas, context))
 }
 
+/// Sets an element's text, touching the DOM only when it changes: a change costs the page a
+/// style and layout pass, and most of the 30 states a second change few panels.
 fn set_text(id: &str, text: &str) {
-    if let Some(element) = document().get_element_by_id(id) {
+    if let Some(element) = document().get_element_by_id(id)
+        && element.text_content().as_deref() != Some(text)
+    {
         element.set_text_content(Some(text));
     }
 }
 
+/// Sets an element's class, touching the DOM only when it changes.
 fn set_class(id: &str, class: &str) {
-    if let Some(element) = document().get_element_by_id(id) {
+    if let Some(element) = document().get_element_by_id(id)
+        && element.class_name() != class
+    {
         element.set_class_name(class);
     }
 }
@@ -121,10 +128,17 @@ fn token() -> String {
         .map_or_else(String::new, |input| input.value().trim().to_owned())
 }
 
+/// Shows `text` in the banner (a warning when `warn`) or hides it, touching the DOM only
+/// where something changes (it is set with every state).
 fn banner(text: Option<&str>, warn: bool) {
-    if let Some(element) = by_id::<HtmlElement>("banner") {
+    let Some(element) = by_id::<HtmlElement>("banner") else {
+        return;
+    };
+    if element.hidden() != text.is_none() {
         element.set_hidden(text.is_none());
-        element.set_class_name(if warn { "banner warn" } else { "banner" });
+    }
+    set_class("banner", if warn { "banner warn" } else { "banner" });
+    if element.text_content().as_deref() != text {
         element.set_text_content(text);
     }
 }
@@ -264,8 +278,11 @@ fn update_state_panels(app: &mut App, state: &LabSnapshot) {
             escape(&device.address)
         ));
     }
-    if let Some(list) = document().get_element_by_id("devices") {
+    if html != app.devices_html
+        && let Some(list) = document().get_element_by_id("devices")
+    {
         list.set_inner_html(&html);
+        app.devices_html = html;
     }
     let mut uncalibrated = 0;
     for (index, sensor) in state.sensors.iter().enumerate().take(4) {
@@ -310,7 +327,11 @@ fn update_state_panels(app: &mut App, state: &LabSnapshot) {
         );
         if let Some(bar) = by_id::<HtmlElement>(&format!("s{index}-bar")) {
             let percent = (force / FULL_SCALE_FORCE_N * 100.0).clamp(0.0, 100.0);
-            let _ = bar.style().set_property("width", &format!("{percent:.0}%"));
+            let width = format!("{percent:.0}%");
+            let style = bar.style();
+            if style.get_property_value("width").ok().as_deref() != Some(width.as_str()) {
+                let _ = style.set_property("width", &width);
+            }
         }
     }
     let message = if !lost.is_empty() {
@@ -434,108 +455,6 @@ fn draw_slip_timeline(app: &App) {
     }
 }
 
-fn put_image(id: &str, width: u32, height: u32, rgba: &[u8]) {
-    let Some((_, context)) = canvas_2d(id) else {
-        return;
-    };
-    if rgba.len() != (width * height * 4) as usize {
-        return;
-    }
-    if let Ok(image) = web_sys::ImageData::new_with_u8_clamped_array_and_sh(
-        wasm_bindgen::Clamped(rgba),
-        width,
-        height,
-    ) {
-        let _ = context.put_image_data(&image, 0.0, 0.0);
-    }
-}
-
-/// Paints every waiting map into its panels (once per animation frame).
-fn paint_pending_maps(app: &mut App) {
-    for (sensor, map, _) in app.pending_maps.take_all() {
-        on_map(app, &map);
-        app.paint_stats
-            .painted(sensor, map.header.captured_at_s, now_ms());
-    }
-    let now = now_ms();
-    if now - app.last_stats_ms >= STATS_EVERY_MS {
-        app.last_stats_ms = now;
-        let latest_ms = app.paint_stats.latest_latency_ms();
-        if let Some(rate_hz) = app
-            .map_rate
-            .as_mut()
-            .and_then(|rate| rate.update(latest_ms))
-        {
-            send_map_request(
-                app,
-                &pptac_protocol::maps::MapRequest {
-                    rate_hz: Some(rate_hz),
-                    sensors: None,
-                },
-            );
-        }
-        publish_paint_stats(app);
-    }
-}
-
-/// Puts the panels' paint statistics on `#sensors` as `data-map-stats` (JSON: maps painted
-/// and replaced unpainted per sensor, capture-to-paint latency over the last 10 s, ms), for
-/// the browser tests and benchmark.
-fn publish_paint_stats(app: &App) {
-    let latency = app.paint_stats.latency();
-    let stats = serde_json::json!({
-        "painted": app.paint_stats.painted,
-        "replaced": app.pending_maps.replaced,
-        "latency_samples": latency.map_or(0, |l| l.samples),
-        "latency_p50_ms": latency.map(|l| l.p50_ms),
-        "latency_p99_ms": latency.map(|l| l.p99_ms),
-        "latency_max_ms": latency.map(|l| l.max_ms),
-        "rate_hz": app.map_rate.as_ref().map(|rate| rate.rate_hz),
-        "page_ms": now_ms(),
-    });
-    if let Some(sensors) = by_id::<Element>("sensors") {
-        let _ = sensors.set_attribute("data-map-stats", &stats.to_string());
-    }
-}
-
-fn on_map(app: &mut App, map: &MapMessage) {
-    protocol::apply_map(&mut app.scene_state, map);
-    app.scene_dirty = true;
-    let header = &map.header;
-    let index = usize::from(header.sensor).min(3);
-    let (width, height) = (u32::from(header.width), u32::from(header.height));
-    put_image(
-        &format!("s{index}-depth"),
-        width,
-        height,
-        &protocol::depth_rgba(map),
-    );
-    if !map.normal_rgb.is_empty() {
-        put_image(
-            &format!("s{index}-normal"),
-            width,
-            height,
-            &protocol::normal_rgba(map),
-        );
-    }
-    app.maps_received[index] += 1;
-    let now = now_ms();
-    let (since, count) = app.map_rate_window[index];
-    if now - since > 1000.0 {
-        let rate = (app.maps_received[index] - count) as f64 * 1000.0 / (now - since).max(1.0);
-        set_text(&format!("s{index}-maps"), &with_unit(Some(rate), 0, "fps"));
-        app.map_rate_window[index] = (now, app.maps_received[index]);
-    }
-    set_text(
-        &format!("s{index}-delay"),
-        &with_unit(
-            Some((header.sent_at_s - header.captured_at_s) * 1e3),
-            1,
-            "ms",
-        ),
-    );
-}
-
 fn ws_url(path: &str) -> String {
     let location = document().location().expect_throw("no location");
     let protocol = if location.protocol().unwrap_or_default() == "https:" {
@@ -616,96 +535,150 @@ fn map_rate_hz() -> f64 {
         .unwrap_or(DEFAULT_MAP_RATE_HZ)
 }
 
-/// Tells `/ws/maps` which sensors to send: all four while the console page (their panels)
-/// shows, none otherwise.
+/// Tells the panels' worker which sensors to stream: all four while the console page (their
+/// panels) shows, none otherwise.
 fn request_map_sensors(app: &App, panels_shown: bool) {
-    let sensors = if panels_shown {
+    let Some(worker) = &app.map_worker else {
+        return;
+    };
+    let message = ToWorker::Sensors {
+        sensors: shown_sensors(panels_shown),
+    };
+    if let Ok(text) = serde_json::to_string(&message) {
+        let _ = worker.post_message(&JsValue::from_str(&text));
+    }
+}
+
+fn shown_sensors(panels_shown: bool) -> Vec<String> {
+    if panels_shown {
         SENSOR_NAMES.iter().map(|name| (*name).to_owned()).collect()
     } else {
         Vec::new()
-    };
-    send_map_request(
-        app,
-        &pptac_protocol::maps::MapRequest {
-            rate_hz: None,
-            sensors: Some(sensors),
-        },
-    );
-}
-
-/// Sends `request` on the open map stream (its fields replace the stream's current ones).
-fn send_map_request(app: &App, request: &pptac_protocol::maps::MapRequest) {
-    let Some(socket) = &app.map_socket else {
-        return;
-    };
-    if socket.ready_state() != WebSocket::OPEN {
-        return;
-    }
-    if let Ok(text) = serde_json::to_string(request) {
-        let _ = socket.send_with_str(&text);
     }
 }
 
-fn connect_maps(shared: &Shared) {
-    let rate = MapRate::new(map_rate_hz());
-    let request = pptac_protocol::maps::MapRequest {
-        rate_hz: Some(rate.initial_hz()),
-        sensors: None,
+/// Starts the sensor panels' worker (`map_worker.js`); once it says it is ready, hands it the
+/// panels' canvases (`start_panels`). Its statistics, stream state and maps for the 3D view
+/// come back as messages.
+fn start_map_worker(shared: &Shared) {
+    let options = WorkerOptions::new();
+    options.set_type(WorkerType::Module);
+    let worker = match Worker::new_with_options("./map_worker.js", &options) {
+        Ok(worker) => worker,
+        Err(error) => {
+            for index in 0..4 {
+                set_text(
+                    &format!("s{index}-empty"),
+                    &format!("map panels unavailable (no module worker: {error:?})"),
+                );
+            }
+            return;
+        }
     };
-    let Ok(socket) = WebSocket::new(&ws_url(&format!("/ws/maps?{}", request.query()))) else {
-        return;
-    };
-    socket.set_binary_type(web_sys::BinaryType::Arraybuffer);
     let app = shared.clone();
     let onmessage = Closure::<dyn FnMut(MessageEvent)>::new(move |event: MessageEvent| {
-        let Ok(buffer) = event.data().dyn_into::<js_sys::ArrayBuffer>() else {
-            return;
-        };
-        let bytes = js_sys::Uint8Array::new(&buffer).to_vec();
-        match pptac_protocol::maps::decode(&bytes) {
-            Ok(map) => {
-                let arrived = now_ms();
-                let mut app = app.borrow_mut();
-                app.paint_stats.arrived(map.header.sent_at_s, arrived);
-                let sensor = usize::from(map.header.sensor);
-                app.pending_maps.put(sensor, map, arrived);
+        let data = event.data();
+        match data.as_string() {
+            Some(text) => match serde_json::from_str::<ToPage>(&text) {
+                Ok(message) => on_worker_message(&app, message),
+                Err(error) => web_sys::console::warn_1(&JsValue::from_str(&format!(
+                    "map worker message: {error}"
+                ))),
+            },
+            None => {
+                if let Ok(buffer) = data.dyn_into::<js_sys::ArrayBuffer>() {
+                    on_scene_map(&mut app.borrow_mut(), &buffer);
+                }
             }
-            Err(error) => web_sys::console::warn_1(&JsValue::from_str(&error.to_string())),
         }
     });
-    socket.set_onmessage(Some(onmessage.as_ref().unchecked_ref()));
+    worker.set_onmessage(Some(onmessage.as_ref().unchecked_ref()));
     onmessage.forget();
-    let app = shared.clone();
-    let onclose = Closure::<dyn FnMut()>::new(move || {
-        for index in 0..4 {
-            set_text(
-                &format!("s{index}-empty"),
-                "map stream unavailable (/ws/maps); retrying",
-            );
+    shared.borrow_mut().map_worker = Some(worker);
+}
+
+fn on_worker_message(shared: &Shared, message: ToPage) {
+    match message {
+        ToPage::Ready => start_panels(&shared.borrow()),
+        ToPage::Connected { connected } => {
+            for index in 0..4 {
+                set_text(
+                    &format!("s{index}-empty"),
+                    if connected {
+                        ""
+                    } else {
+                        "map stream unavailable (/ws/maps); retrying"
+                    },
+                );
+            }
         }
-        let app = app.clone();
-        let retry = Closure::once_into_js(move || connect_maps(&app));
-        if let Some(window) = web_sys::window() {
-            let _ = window
-                .set_timeout_with_callback_and_timeout_and_arguments_0(retry.unchecked_ref(), 3000);
+        ToPage::Stats { stats, panels } => {
+            if let Some(sensors) = by_id::<Element>("sensors") {
+                let _ = sensors.set_attribute("data-map-stats", &stats.to_string());
+            }
+            for (index, panel) in panels.iter().enumerate() {
+                set_text(
+                    &format!("s{index}-maps"),
+                    &with_unit(Some(panel.maps_per_s), 0, "fps"),
+                );
+                set_text(
+                    &format!("s{index}-delay"),
+                    &with_unit(panel.server_delay_ms, 1, "ms"),
+                );
+            }
         }
-    });
-    socket.set_onclose(Some(onclose.as_ref().unchecked_ref()));
-    onclose.forget();
-    let app = shared.clone();
-    let onopen = Closure::<dyn FnMut()>::new(move || {
-        for index in 0..4 {
-            set_text(&format!("s{index}-empty"), "");
+    }
+}
+
+/// Hands the eight panel canvases to the worker, which paints them from then on (each is
+/// marked `data-offscreen`: the page can no longer read it through a 2D context).
+fn start_panels(app: &App) {
+    let Some(worker) = &app.map_worker else {
+        return;
+    };
+    let canvases = js_sys::Array::new();
+    for index in 0..4 {
+        for kind in ["depth", "normal"] {
+            let Some(canvas) = by_id::<HtmlCanvasElement>(&format!("s{index}-{kind}")) else {
+                return;
+            };
+            let Ok(offscreen) = canvas.transfer_control_to_offscreen() else {
+                return;
+            };
+            let _ = canvas.set_attribute("data-offscreen", "true");
+            canvases.push(&offscreen);
         }
-        if current_page() != "console" {
-            request_map_sensors(&app.borrow(), false);
+    }
+    let sensors: js_sys::Array = shown_sensors(current_page() == "console")
+        .iter()
+        .map(|name| JsValue::from_str(name))
+        .collect();
+    let start = js_sys::Object::new();
+    let fields = [
+        ("kind", JsValue::from_str("start")),
+        ("ws_url", JsValue::from_str(&ws_url("/ws/maps"))),
+        ("wanted_hz", JsValue::from_f64(map_rate_hz())),
+        ("sensors", sensors.into()),
+        ("canvases", canvases.clone().into()),
+    ];
+    for (name, value) in fields {
+        let _ = js_sys::Reflect::set(&start, &JsValue::from_str(name), &value);
+    }
+    if let Err(error) = worker.post_message_with_transfer(&start, &canvases) {
+        web_sys::console::warn_1(&error);
+    }
+}
+
+/// A map the worker forwarded for the 3D view: onto its dome.
+fn on_scene_map(app: &mut App, buffer: &js_sys::ArrayBuffer) {
+    let bytes = js_sys::Uint8Array::new(buffer).to_vec();
+    match pptac_protocol::maps::decode(&bytes) {
+        Ok(map) => {
+            protocol::apply_map(&mut app.scene_state, &map);
+            app.scene_dirty = true;
         }
-    });
-    socket.set_onopen(Some(onopen.as_ref().unchecked_ref()));
-    onopen.forget();
-    let mut app = shared.borrow_mut();
-    app.map_socket = Some(socket);
-    app.map_rate = Some(rate);
+        Err(error) => web_sys::console::warn_1(&JsValue::from_str(&error.to_string())),
+    }
 }
 
 async fn init_gpu(canvas: HtmlCanvasElement) -> Result<Gpu, String> {
@@ -726,6 +699,11 @@ async fn init_gpu(canvas: HtmlCanvasElement) -> Result<Gpu, String> {
         .await
         .map_err(|e| format!("no WebGPU or WebGL2 adapter: {e}"))?;
     let info = adapter.get_info();
+    let name = info.name.to_lowercase();
+    let software = info.device_type == wgpu::DeviceType::Cpu
+        || ["swiftshader", "llvmpipe", "softpipe"]
+            .iter()
+            .any(|rasteriser| name.contains(rasteriser));
     let backend = match info.backend {
         wgpu::Backend::BrowserWebGpu => "WebGPU".to_owned(),
         wgpu::Backend::Gl => "WebGL2".to_owned(),
@@ -755,6 +733,7 @@ async fn init_gpu(canvas: HtmlCanvasElement) -> Result<Gpu, String> {
         config,
         scene,
         backend,
+        software,
     })
 }
 
@@ -762,9 +741,11 @@ fn render_frame(app: &mut App) {
     let Some(canvas) = by_id::<HtmlCanvasElement>("scene") else {
         return;
     };
+    let software = app.gpu.as_ref().is_some_and(|gpu| gpu.software);
     let ratio = web_sys::window()
         .map_or(1.0, |w| w.device_pixel_ratio())
-        .clamp(1.0, 2.0);
+        .clamp(1.0, 2.0)
+        * if software { SOFTWARE_SCENE_SCALE } else { 1.0 };
     let width = ((f64::from(canvas.client_width()) * ratio) as u32).clamp(64, 2048);
     let height = ((f64::from(canvas.client_height()) * ratio) as u32).clamp(48, 2048);
     let resized = canvas.width() != width || canvas.height() != height;
@@ -809,14 +790,20 @@ fn render_frame(app: &mut App) {
         set_text(
             "view-status",
             &format!(
-                "{} · {} triangles · drag to orbit, wheel to zoom",
+                "{}{} · {} triangles · drag to orbit, wheel to zoom",
                 gpu.backend,
+                if gpu.software {
+                    " (software rasteriser: half resolution, 10 fps at most)"
+                } else {
+                    ""
+                },
                 scene.vertices.len() / 3
             ),
         );
         if let Some(canvas) = by_id::<Element>("scene") {
             let _ = canvas.set_attribute("data-frames", &frames_drawn.to_string());
             let _ = canvas.set_attribute("data-backend", &gpu.backend);
+            let _ = canvas.set_attribute("data-software", &gpu.software.to_string());
         }
     }
 }
@@ -828,9 +815,13 @@ fn animation_loop(shared: Shared) {
     *callback.borrow_mut() = Some(Closure::new(move || {
         {
             let mut app = shared.borrow_mut();
-            paint_pending_maps(&mut app);
             let now = now_ms();
-            let interval = SCENE_MIN_INTERVAL_MS.max(app.scene_draw_cost_ms / SCENE_TIME_SHARE);
+            let least_interval_ms = if app.gpu.as_ref().is_some_and(|gpu| gpu.software) {
+                SOFTWARE_SCENE_MIN_INTERVAL_MS
+            } else {
+                SCENE_MIN_INTERVAL_MS
+            };
+            let interval = least_interval_ms.max(app.scene_draw_cost_ms / SCENE_TIME_SHARE);
             if (app.scene_dirty && now - app.last_scene_draw_ms >= interval) || app.frames_drawn < 3
             {
                 app.last_scene_draw_ms = now;
@@ -1122,6 +1113,11 @@ fn current_page() -> String {
 /// Starts the console: panels, sockets, the renderer, the animation loop.
 #[wasm_bindgen(start)]
 pub fn start() {
+    // The same module starts in the panels' worker (`map_worker::map_worker_main`), where
+    // there is no page to build.
+    if web_sys::window().is_none() {
+        return;
+    }
     build_sensor_panels();
     let shared: Shared = Rc::new(RefCell::new(App {
         builder: SceneBuilder::fr3_pptac().ok(),
@@ -1131,7 +1127,7 @@ pub fn start() {
     wire_controls(&shared);
     show_page(&current_page());
     connect_state(&shared);
-    connect_maps(&shared);
+    start_map_worker(&shared);
     refresh_raw_frames();
     let refresh = Closure::<dyn FnMut()>::new(refresh_raw_frames);
     if let Some(window) = web_sys::window() {

@@ -3,7 +3,7 @@
 //!
 //! * `/ws/maps` maps put on their domes ([`apply_map`]);
 //! * `/ws` states applied to the 3D scene ([`apply_state`]);
-//! * map images for the sensor panels ([`depth_rgba`], [`normal_rgba`]).
+//! * map images for the sensor panels ([`DepthPalette`], [`normal_rgba_into`]).
 
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use pptac_protocol::LabSnapshot;
@@ -54,32 +54,71 @@ fn srgb_byte(linear: f32) -> u8 {
     (encoded * 255.0).round() as u8
 }
 
-/// The depth map as RGBA pixels in the 3D view's colour map (black where not seen).
-pub fn depth_rgba(map: &MapMessage) -> Vec<u8> {
-    let mut out = Vec::with_capacity(map.depth_mm.len() * 4);
-    for depth in &map.depth_mm {
-        if depth.is_finite() {
-            let colour = depth_colour(*depth);
-            out.extend([
-                srgb_byte(colour[0]),
-                srgb_byte(colour[1]),
-                srgb_byte(colour[2]),
-                255,
-            ]);
-        } else {
-            out.extend([0, 0, 0, 255]);
-        }
-    }
-    out
+/// The 3D view's colour map of depth as sRGB bytes, one entry per unit of a map's depth
+/// scale up to where the map saturates: a map's depths are whole units of its scale, so a
+/// lookup gives each pixel exactly the colour [`depth_colour`] gives it, without three powers
+/// a pixel (19 200 pixels a map, four sensors, tens of maps a second).
+#[derive(Debug, Clone, Default)]
+pub struct DepthPalette {
+    /// The depth scale the table was built for, mm per unit.
+    scale_mm: f32,
+    /// RGBA of each depth unit; depths past the end take the last entry.
+    colours: Vec<[u8; 4]>,
 }
 
-/// The normal map as RGBA pixels (x, y, z -> R, G, B; black where not seen).
-pub fn normal_rgba(map: &MapMessage) -> Vec<u8> {
-    let mut out = Vec::with_capacity(map.normal_rgb.len() / 3 * 4);
+/// Depth at and beyond which the colour map no longer changes, mm.
+const PALETTE_SATURATES_MM: f32 = 2.0;
+/// Most entries a palette holds (a scale finer than 2 mm / this is sampled only this far).
+const PALETTE_MAX_ENTRIES: usize = 1 << 16;
+
+impl DepthPalette {
+    /// Fills `out` with `map`'s depth as RGBA pixels (black where not seen), rebuilding the
+    /// table first when the map's depth scale differs from the one it was built for.
+    pub fn depth_rgba_into(&mut self, map: &MapMessage, out: &mut Vec<u8>) {
+        let scale_mm = map.header.depth_scale_mm;
+        if self.colours.is_empty() || self.scale_mm != scale_mm {
+            self.rebuild(scale_mm);
+        }
+        out.clear();
+        out.reserve(map.depth_mm.len() * 4);
+        let last = self.colours.len() - 1;
+        for depth in &map.depth_mm {
+            if depth.is_finite() {
+                let units = (depth / self.scale_mm).round().max(0.0) as usize;
+                out.extend(self.colours[units.min(last)]);
+            } else {
+                out.extend([0, 0, 0, 255]);
+            }
+        }
+    }
+
+    fn rebuild(&mut self, scale_mm: f32) {
+        let usable = scale_mm.is_finite() && scale_mm > 0.0;
+        self.scale_mm = if usable { scale_mm } else { 1.0 };
+        let entries = ((PALETTE_SATURATES_MM / self.scale_mm).ceil() as usize + 1)
+            .clamp(2, PALETTE_MAX_ENTRIES);
+        self.colours = (0..entries)
+            .map(|units| {
+                // The same product the decoder forms, so that the lookup is exact.
+                let colour = depth_colour(units as f32 * self.scale_mm);
+                [
+                    srgb_byte(colour[0]),
+                    srgb_byte(colour[1]),
+                    srgb_byte(colour[2]),
+                    255,
+                ]
+            })
+            .collect();
+    }
+}
+
+/// Fills `out` with the normal map as RGBA pixels (x, y, z -> R, G, B; black where not seen).
+pub fn normal_rgba_into(map: &MapMessage, out: &mut Vec<u8>) {
+    out.clear();
+    out.reserve(map.normal_rgb.len() / 3 * 4);
     for rgb in map.normal_rgb.chunks_exact(3) {
         out.extend([rgb[0], rgb[1], rgb[2], 255]);
     }
-    out
 }
 
 /// A number with its unit and a fixed number of decimals, or an em dash when absent.
@@ -95,6 +134,25 @@ mod tests {
     use pptac_protocol::maps::{MAP_HEIGHT, MAP_WIDTH, SensorMap, decode, encode};
 
     use super::*;
+
+    /// The depth map as RGBA pixels, computed pixel by pixel: what the palette must give.
+    fn depth_rgba(map: &MapMessage) -> Vec<u8> {
+        let mut out = Vec::with_capacity(map.depth_mm.len() * 4);
+        for depth in &map.depth_mm {
+            if depth.is_finite() {
+                let colour = depth_colour(*depth);
+                out.extend([
+                    srgb_byte(colour[0]),
+                    srgb_byte(colour[1]),
+                    srgb_byte(colour[2]),
+                    255,
+                ]);
+            } else {
+                out.extend([0, 0, 0, 255]);
+            }
+        }
+        out
+    }
 
     fn map() -> MapMessage {
         let pixels = (MAP_WIDTH * MAP_HEIGHT) as usize;
@@ -126,9 +184,35 @@ mod tests {
         let placed = scene.domes[1].depth_map.as_ref().unwrap();
         assert_eq!((placed.width, placed.height), (MAP_WIDTH, MAP_HEIGHT));
         assert!(scene.domes[0].depth_map.is_none());
-        assert_eq!(normal_rgba(&map)[..4], [128, 128, 255, 255]);
-        assert_eq!(depth_rgba(&map)[..4], [0, 0, 0, 255]);
-        assert_ne!(depth_rgba(&map)[4..8], [0, 0, 0, 255]);
+        let mut rgba = Vec::new();
+        normal_rgba_into(&map, &mut rgba);
+        assert_eq!(rgba[..4], [128, 128, 255, 255]);
+        DepthPalette::default().depth_rgba_into(&map, &mut rgba);
+        assert_eq!(rgba[..4], [0, 0, 0, 255]);
+        assert_ne!(rgba[4..8], [0, 0, 0, 255]);
+    }
+
+    #[test]
+    fn the_palette_gives_every_depth_the_colour_map_s_own_colour() {
+        let mut map = map();
+        let scale = map.header.depth_scale_mm;
+        // Every unit up to past saturation, as the decoder forms them, and one not seen.
+        let units = (0..map.depth_mm.len()).map(|i| (i % 4500) as u16);
+        for (depth, unit) in map.depth_mm.iter_mut().zip(units) {
+            *depth = f32::from(unit) * scale;
+        }
+        map.depth_mm[7] = f32::NAN;
+        let mut palette = DepthPalette::default();
+        let mut rgba = Vec::new();
+        palette.depth_rgba_into(&map, &mut rgba);
+        assert_eq!(rgba, depth_rgba(&map));
+        // Another scale rebuilds the table.
+        map.header.depth_scale_mm = scale * 2.0;
+        for depth in &mut map.depth_mm {
+            *depth *= 2.0;
+        }
+        palette.depth_rgba_into(&map, &mut rgba);
+        assert_eq!(rgba, depth_rgba(&map));
     }
 
     #[test]

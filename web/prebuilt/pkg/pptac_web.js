@@ -1,4 +1,12 @@
 /**
+ * The worker's entry point (`map_worker.js` calls it once the module is loaded): listens
+ * for the page's start message and says it is ready.
+ */
+export function map_worker_main() {
+    wasm.map_worker_main();
+}
+
+/**
  * Starts the console: panels, sockets, the renderer, the animation loop.
  */
 export function start() {
@@ -184,6 +192,13 @@ function __wbg_get_imports() {
         __wbg_childElementCount_86fe9ddc618f0671: function(arg0) {
             const ret = arg0.childElementCount;
             return ret;
+        },
+        __wbg_className_21cd2b41431f18fa: function(arg0, arg1) {
+            const ret = arg1.className;
+            const ptr1 = passStringToWasm0(ret, wasm.__wbindgen_malloc, wasm.__wbindgen_realloc);
+            const len1 = WASM_VECTOR_LEN;
+            getDataViewMemory0().setInt32((arg0 >>> 0) + 4 * 1, len1, true);
+            getDataViewMemory0().setInt32((arg0 >>> 0) + 4 * 0, ptr1, true);
         },
         __wbg_clearBufferfv_474b28c18db287a8: function(arg0, arg1, arg2, arg3, arg4) {
             arg0.clearBufferfv(arg1 >>> 0, arg2, getArrayF32FromWasm0(arg3, arg4));
@@ -689,6 +704,13 @@ function __wbg_get_imports() {
             const ret = arg0.getProgramParameter(arg1, arg2 >>> 0);
             return ret;
         },
+        __wbg_getPropertyValue_c0aae8b8341401f1: function() { return handleError(function (arg0, arg1, arg2, arg3) {
+            const ret = arg1.getPropertyValue(getStringFromWasm0(arg2, arg3));
+            const ptr1 = passStringToWasm0(ret, wasm.__wbindgen_malloc, wasm.__wbindgen_realloc);
+            const len1 = WASM_VECTOR_LEN;
+            getDataViewMemory0().setInt32((arg0 >>> 0) + 4 * 1, len1, true);
+            getDataViewMemory0().setInt32((arg0 >>> 0) + 4 * 0, ptr1, true);
+        }, arguments); },
         __wbg_getQueryParameter_0beb5dc153d8ca4f: function(arg0, arg1, arg2) {
             const ret = arg0.getQueryParameter(arg1, arg2 >>> 0);
             return ret;
@@ -742,6 +764,14 @@ function __wbg_get_imports() {
         __wbg_get_0c55869fe53c7d14: function(arg0, arg1) {
             const ret = arg0[arg1 >>> 0];
             return isLikeNone(ret) ? 0 : addToExternrefTable0(ret);
+        },
+        __wbg_get_2080c49015e35254: function() { return handleError(function (arg0, arg1) {
+            const ret = Reflect.get(arg0, arg1);
+            return ret;
+        }, arguments); },
+        __wbg_get_d7176cfb76d71114: function(arg0, arg1) {
+            const ret = arg0[arg1 >>> 0];
+            return ret;
         },
         __wbg_get_unchecked_e6325ad374eff861: function(arg0, arg1) {
             const ret = arg0[arg1 >>> 0];
@@ -812,6 +842,16 @@ function __wbg_get_imports() {
             const ret = result;
             return ret;
         },
+        __wbg_instanceof_DedicatedWorkerGlobalScope_3f1bee35601e7e7b: function(arg0) {
+            let result;
+            try {
+                result = arg0 instanceof DedicatedWorkerGlobalScope;
+            } catch (_) {
+                result = false;
+            }
+            const ret = result;
+            return ret;
+        },
         __wbg_instanceof_Element_05dbb22ded594343: function(arg0) {
             let result;
             try {
@@ -872,6 +912,26 @@ function __wbg_get_imports() {
             const ret = result;
             return ret;
         },
+        __wbg_instanceof_OffscreenCanvasRenderingContext2d_a3c87a6b00a4bf2f: function(arg0) {
+            let result;
+            try {
+                result = arg0 instanceof OffscreenCanvasRenderingContext2D;
+            } catch (_) {
+                result = false;
+            }
+            const ret = result;
+            return ret;
+        },
+        __wbg_instanceof_OffscreenCanvas_fcf6ec01367f54ec: function(arg0) {
+            let result;
+            try {
+                result = arg0 instanceof OffscreenCanvas;
+            } catch (_) {
+                result = false;
+            }
+            const ret = result;
+            return ret;
+        },
         __wbg_instanceof_Response_5b0b4f7f1daeae51: function(arg0) {
             let result;
             try {
@@ -905,6 +965,10 @@ function __wbg_get_imports() {
         __wbg_invalidateFramebuffer_33206c632642a1bd: function() { return handleError(function (arg0, arg1, arg2) {
             arg0.invalidateFramebuffer(arg1 >>> 0, arg2);
         }, arguments); },
+        __wbg_isArray_bcf1376d0d732d08: function(arg0) {
+            const ret = Array.isArray(arg0);
+            return ret;
+        },
         __wbg_isFallbackAdapter_b70ad418e985d5d4: function(arg0) {
             const ret = arg0.isFallbackAdapter;
             return ret;
@@ -1147,6 +1211,10 @@ function __wbg_get_imports() {
             const ret = new Uint8Array(arg0, arg1 >>> 0, arg2 >>> 0);
             return ret;
         },
+        __wbg_new_with_options_4e2ed14ce2ee51dd: function() { return handleError(function (arg0, arg1, arg2) {
+            const ret = new Worker(getStringFromWasm0(arg0, arg1), arg2);
+            return ret;
+        }, arguments); },
         __wbg_new_with_u8_clamped_array_and_sh_e5d757b60792d996: function() { return handleError(function (arg0, arg1, arg2, arg3) {
             const ret = new ImageData(getClampedArrayU8FromWasm0(arg0, arg1), arg2 >>> 0, arg3 >>> 0);
             return ret;
@@ -1167,6 +1235,10 @@ function __wbg_get_imports() {
             const ret = arg0.onSubmittedWorkDone();
             return ret;
         },
+        __wbg_performance_2584c0f220473336: function(arg0) {
+            const ret = arg0.performance;
+            return isLikeNone(ret) ? 0 : addToExternrefTable0(ret);
+        },
         __wbg_performance_50e6a3f8dc80bbca: function(arg0) {
             const ret = arg0.performance;
             return isLikeNone(ret) ? 0 : addToExternrefTable0(ret);
@@ -1183,6 +1255,18 @@ function __wbg_get_imports() {
         __wbg_polygonOffset_acf166e60739dbfa: function(arg0, arg1, arg2) {
             arg0.polygonOffset(arg1, arg2);
         },
+        __wbg_postMessage_408dcc1ee376f42d: function() { return handleError(function (arg0, arg1) {
+            arg0.postMessage(arg1);
+        }, arguments); },
+        __wbg_postMessage_61772322081d1756: function() { return handleError(function (arg0, arg1) {
+            arg0.postMessage(arg1);
+        }, arguments); },
+        __wbg_postMessage_66ca6903a8743f39: function() { return handleError(function (arg0, arg1, arg2) {
+            arg0.postMessage(arg1, arg2);
+        }, arguments); },
+        __wbg_postMessage_bd2251942b5b5242: function() { return handleError(function (arg0, arg1, arg2) {
+            arg0.postMessage(arg1, arg2);
+        }, arguments); },
         __wbg_preventDefault_cfb06b02e7406899: function(arg0) {
             arg0.preventDefault();
         },
@@ -1200,7 +1284,7 @@ function __wbg_get_imports() {
             const ret = arg0.push(arg1);
             return ret;
         },
-        __wbg_putImageData_4c8f5c533216d0a0: function() { return handleError(function (arg0, arg1, arg2, arg3) {
+        __wbg_putImageData_552dbe8b408efdf3: function() { return handleError(function (arg0, arg1, arg2, arg3) {
             arg0.putImageData(arg1, arg2, arg3);
         }, arguments); },
         __wbg_queryCounterEXT_d43bae4582de7efd: function(arg0, arg1, arg2) {
@@ -1261,6 +1345,10 @@ function __wbg_get_imports() {
             const ret = arg0.requestAdapter(arg1);
             return ret;
         },
+        __wbg_requestAnimationFrame_764ab2ad65d61967: function() { return handleError(function (arg0, arg1) {
+            const ret = arg0.requestAnimationFrame(arg1);
+            return ret;
+        }, arguments); },
         __wbg_requestAnimationFrame_9ba49d36a19ca83c: function() { return handleError(function (arg0, arg1) {
             const ret = arg0.requestAnimationFrame(arg1);
             return ret;
@@ -1328,6 +1416,10 @@ function __wbg_get_imports() {
         },
         __wbg_setProperty_3fe74e09d53acb0b: function() { return handleError(function (arg0, arg1, arg2, arg3, arg4) {
             arg0.setProperty(getStringFromWasm0(arg1, arg2), getStringFromWasm0(arg3, arg4));
+        }, arguments); },
+        __wbg_setTimeout_7b54aa5f72cd7066: function() { return handleError(function (arg0, arg1, arg2) {
+            const ret = arg0.setTimeout(arg1, arg2);
+            return ret;
         }, arguments); },
         __wbg_setTimeout_9ef22b48643bd7de: function() { return handleError(function (arg0, arg1, arg2) {
             const ret = arg0.setTimeout(arg1, arg2);
@@ -1661,6 +1753,12 @@ function __wbg_get_imports() {
         __wbg_set_onmessage_26abc49cfa5f9ffc: function(arg0, arg1) {
             arg0.onmessage = arg1;
         },
+        __wbg_set_onmessage_4565eb0ef03ee0f9: function(arg0, arg1) {
+            arg0.onmessage = arg1;
+        },
+        __wbg_set_onmessage_fb42c85f5237566a: function(arg0, arg1) {
+            arg0.onmessage = arg1;
+        },
         __wbg_set_onopen_757be120cc7b1ea6: function(arg0, arg1) {
             arg0.onopen = arg1;
         },
@@ -1786,6 +1884,9 @@ function __wbg_get_imports() {
         },
         __wbg_set_topology_ed2942658d3771ab: function(arg0, arg1) {
             arg0.topology = __wbindgen_enum_GpuPrimitiveTopology[arg1];
+        },
+        __wbg_set_type_4308a9d5a5949ede: function(arg0, arg1) {
+            arg0.type = __wbindgen_enum_WorkerType[arg1];
         },
         __wbg_set_type_6cc967b44400577b: function(arg0, arg1) {
             arg0.type = __wbindgen_enum_GpuSamplerBindingType[arg1];
@@ -2001,6 +2102,13 @@ function __wbg_get_imports() {
         __wbg_texSubImage3D_ed8982daddcccd1e: function() { return handleError(function (arg0, arg1, arg2, arg3, arg4, arg5, arg6, arg7, arg8, arg9, arg10, arg11) {
             arg0.texSubImage3D(arg1 >>> 0, arg2, arg3, arg4, arg5, arg6, arg7, arg8, arg9 >>> 0, arg10 >>> 0, arg11);
         }, arguments); },
+        __wbg_textContent_240d7f8264a6246e: function(arg0, arg1) {
+            const ret = arg1.textContent;
+            var ptr1 = isLikeNone(ret) ? 0 : passStringToWasm0(ret, wasm.__wbindgen_malloc, wasm.__wbindgen_realloc);
+            var len1 = WASM_VECTOR_LEN;
+            getDataViewMemory0().setInt32((arg0 >>> 0) + 4 * 1, len1, true);
+            getDataViewMemory0().setInt32((arg0 >>> 0) + 4 * 0, ptr1, true);
+        },
         __wbg_text_5240eb2c41de8292: function() { return handleError(function (arg0) {
             const ret = arg0.text();
             return ret;
@@ -2013,6 +2121,10 @@ function __wbg_get_imports() {
             const ret = arg0.then(arg1);
             return ret;
         },
+        __wbg_transferControlToOffscreen_7c621f7be230ecb9: function() { return handleError(function (arg0) {
+            const ret = arg0.transferControlToOffscreen();
+            return ret;
+        }, arguments); },
         __wbg_translate_73a88129c5d9f3b2: function() { return handleError(function (arg0, arg1, arg2) {
             arg0.translate(arg1, arg2);
         }, arguments); },
@@ -2179,52 +2291,52 @@ function __wbg_get_imports() {
             arg0.writeBuffer(arg1, arg2, getArrayU8FromWasm0(arg3, arg4), arg5, arg6);
         }, arguments); },
         __wbindgen_generic_0000000000000001: function(arg0, arg1) {
-            // Cast intrinsic for `Closure(Closure { owned: true, function: Function { arguments: [Externref], shim_idx: 2758, ret: Result(Unit), inner_ret: Some(Result(Unit)) }, mutable: true }) -> Externref`.
+            // Cast intrinsic for `Closure(Closure { owned: true, function: Function { arguments: [Externref], shim_idx: 2776, ret: Result(Unit), inner_ret: Some(Result(Unit)) }, mutable: true }) -> Externref`.
             const ret = makeMutClosure(arg0, arg1, wasm_bindgen_498190774a7c61a___convert__closures_____invoke___wasm_bindgen_498190774a7c61a___JsValue__core_11cf33297374e0b2___result__Result_____wasm_bindgen_498190774a7c61a___JsError___true_);
             return ret;
         },
         __wbindgen_generic_0000000000000002: function(arg0, arg1) {
-            // Cast intrinsic for `Closure(Closure { owned: true, function: Function { arguments: [NamedExternref("Event")], shim_idx: 129, ret: Unit, inner_ret: Some(Unit) }, mutable: true }) -> Externref`.
-            const ret = makeMutClosure(arg0, arg1, wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_58872d5e7f618178___features__gen_WheelEvent__WheelEvent______true_);
+            // Cast intrinsic for `Closure(Closure { owned: true, function: Function { arguments: [NamedExternref("Event")], shim_idx: 201, ret: Unit, inner_ret: Some(Unit) }, mutable: true }) -> Externref`.
+            const ret = makeMutClosure(arg0, arg1, wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_42c06b0eefb0bb15___features__gen_WheelEvent__WheelEvent______true_);
             return ret;
         },
         __wbindgen_generic_0000000000000003: function(arg0, arg1) {
-            // Cast intrinsic for `Closure(Closure { owned: true, function: Function { arguments: [NamedExternref("GPUDevice")], shim_idx: 681, ret: Result(Unit), inner_ret: Some(Result(Unit)) }, mutable: true }) -> Externref`.
-            const ret = makeMutClosure(arg0, arg1, wasm_bindgen_498190774a7c61a___convert__closures_____invoke___wasm_bindgen_498190774a7c61a___sys__JsNullable_wgpu_7c1fdb1ca823c1d7___backend__webgpu__webgpu_sys__gen_GpuError__GpuError___core_11cf33297374e0b2___result__Result_____wasm_bindgen_498190774a7c61a___JsError___true_);
+            // Cast intrinsic for `Closure(Closure { owned: true, function: Function { arguments: [NamedExternref("GPUDevice")], shim_idx: 700, ret: Result(Unit), inner_ret: Some(Result(Unit)) }, mutable: true }) -> Externref`.
+            const ret = makeMutClosure(arg0, arg1, wasm_bindgen_498190774a7c61a___convert__closures_____invoke___wasm_bindgen_498190774a7c61a___sys__JsNullable_wgpu_d12d36e341f3c2d8___backend__webgpu__webgpu_sys__gen_GpuError__GpuError___core_11cf33297374e0b2___result__Result_____wasm_bindgen_498190774a7c61a___JsError___true_);
             return ret;
         },
         __wbindgen_generic_0000000000000004: function(arg0, arg1) {
-            // Cast intrinsic for `Closure(Closure { owned: true, function: Function { arguments: [NamedExternref("KeyboardEvent")], shim_idx: 129, ret: Unit, inner_ret: Some(Unit) }, mutable: true }) -> Externref`.
-            const ret = makeMutClosure(arg0, arg1, wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_58872d5e7f618178___features__gen_WheelEvent__WheelEvent______true__4);
+            // Cast intrinsic for `Closure(Closure { owned: true, function: Function { arguments: [NamedExternref("KeyboardEvent")], shim_idx: 201, ret: Unit, inner_ret: Some(Unit) }, mutable: true }) -> Externref`.
+            const ret = makeMutClosure(arg0, arg1, wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_42c06b0eefb0bb15___features__gen_WheelEvent__WheelEvent______true__5);
             return ret;
         },
         __wbindgen_generic_0000000000000005: function(arg0, arg1) {
-            // Cast intrinsic for `Closure(Closure { owned: true, function: Function { arguments: [NamedExternref("MessageEvent")], shim_idx: 129, ret: Unit, inner_ret: Some(Unit) }, mutable: true }) -> Externref`.
-            const ret = makeMutClosure(arg0, arg1, wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_58872d5e7f618178___features__gen_WheelEvent__WheelEvent______true__5);
+            // Cast intrinsic for `Closure(Closure { owned: true, function: Function { arguments: [NamedExternref("MessageEvent")], shim_idx: 201, ret: Unit, inner_ret: Some(Unit) }, mutable: true }) -> Externref`.
+            const ret = makeMutClosure(arg0, arg1, wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_42c06b0eefb0bb15___features__gen_WheelEvent__WheelEvent______true__6);
             return ret;
         },
         __wbindgen_generic_0000000000000006: function(arg0, arg1) {
-            // Cast intrinsic for `Closure(Closure { owned: true, function: Function { arguments: [NamedExternref("PointerEvent")], shim_idx: 129, ret: Unit, inner_ret: Some(Unit) }, mutable: true }) -> Externref`.
-            const ret = makeMutClosure(arg0, arg1, wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_58872d5e7f618178___features__gen_WheelEvent__WheelEvent______true__6);
+            // Cast intrinsic for `Closure(Closure { owned: true, function: Function { arguments: [NamedExternref("PointerEvent")], shim_idx: 201, ret: Unit, inner_ret: Some(Unit) }, mutable: true }) -> Externref`.
+            const ret = makeMutClosure(arg0, arg1, wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_42c06b0eefb0bb15___features__gen_WheelEvent__WheelEvent______true__7);
             return ret;
         },
         __wbindgen_generic_0000000000000007: function(arg0, arg1) {
-            // Cast intrinsic for `Closure(Closure { owned: true, function: Function { arguments: [NamedExternref("WheelEvent")], shim_idx: 129, ret: Unit, inner_ret: Some(Unit) }, mutable: true }) -> Externref`.
-            const ret = makeMutClosure(arg0, arg1, wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_58872d5e7f618178___features__gen_WheelEvent__WheelEvent______true__7);
+            // Cast intrinsic for `Closure(Closure { owned: true, function: Function { arguments: [NamedExternref("WheelEvent")], shim_idx: 201, ret: Unit, inner_ret: Some(Unit) }, mutable: true }) -> Externref`.
+            const ret = makeMutClosure(arg0, arg1, wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_42c06b0eefb0bb15___features__gen_WheelEvent__WheelEvent______true__8);
             return ret;
         },
         __wbindgen_generic_0000000000000008: function(arg0, arg1) {
-            // Cast intrinsic for `Closure(Closure { owned: true, function: Function { arguments: [NamedExternref("any")], shim_idx: 681, ret: Result(Unit), inner_ret: Some(Result(Unit)) }, mutable: true }) -> Externref`.
-            const ret = makeMutClosure(arg0, arg1, wasm_bindgen_498190774a7c61a___convert__closures_____invoke___wasm_bindgen_498190774a7c61a___sys__JsNullable_wgpu_7c1fdb1ca823c1d7___backend__webgpu__webgpu_sys__gen_GpuError__GpuError___core_11cf33297374e0b2___result__Result_____wasm_bindgen_498190774a7c61a___JsError___true__8);
+            // Cast intrinsic for `Closure(Closure { owned: true, function: Function { arguments: [NamedExternref("any")], shim_idx: 700, ret: Result(Unit), inner_ret: Some(Result(Unit)) }, mutable: true }) -> Externref`.
+            const ret = makeMutClosure(arg0, arg1, wasm_bindgen_498190774a7c61a___convert__closures_____invoke___wasm_bindgen_498190774a7c61a___sys__JsNullable_wgpu_d12d36e341f3c2d8___backend__webgpu__webgpu_sys__gen_GpuError__GpuError___core_11cf33297374e0b2___result__Result_____wasm_bindgen_498190774a7c61a___JsError___true__9);
             return ret;
         },
         __wbindgen_generic_0000000000000009: function(arg0, arg1) {
-            // Cast intrinsic for `Closure(Closure { owned: true, function: Function { arguments: [NamedExternref("undefined")], shim_idx: 681, ret: Result(Unit), inner_ret: Some(Result(Unit)) }, mutable: true }) -> Externref`.
-            const ret = makeMutClosure(arg0, arg1, wasm_bindgen_498190774a7c61a___convert__closures_____invoke___wasm_bindgen_498190774a7c61a___sys__JsNullable_wgpu_7c1fdb1ca823c1d7___backend__webgpu__webgpu_sys__gen_GpuError__GpuError___core_11cf33297374e0b2___result__Result_____wasm_bindgen_498190774a7c61a___JsError___true__9);
+            // Cast intrinsic for `Closure(Closure { owned: true, function: Function { arguments: [NamedExternref("undefined")], shim_idx: 700, ret: Result(Unit), inner_ret: Some(Result(Unit)) }, mutable: true }) -> Externref`.
+            const ret = makeMutClosure(arg0, arg1, wasm_bindgen_498190774a7c61a___convert__closures_____invoke___wasm_bindgen_498190774a7c61a___sys__JsNullable_wgpu_d12d36e341f3c2d8___backend__webgpu__webgpu_sys__gen_GpuError__GpuError___core_11cf33297374e0b2___result__Result_____wasm_bindgen_498190774a7c61a___JsError___true__10);
             return ret;
         },
         __wbindgen_generic_000000000000000a: function(arg0, arg1) {
-            // Cast intrinsic for `Closure(Closure { owned: true, function: Function { arguments: [], shim_idx: 135, ret: Unit, inner_ret: Some(Unit) }, mutable: true }) -> Externref`.
+            // Cast intrinsic for `Closure(Closure { owned: true, function: Function { arguments: [], shim_idx: 207, ret: Unit, inner_ret: Some(Unit) }, mutable: true }) -> Externref`.
             const ret = makeMutClosure(arg0, arg1, wasm_bindgen_498190774a7c61a___convert__closures_____invoke_______true_);
             return ret;
         },
@@ -2292,24 +2404,24 @@ function wasm_bindgen_498190774a7c61a___convert__closures_____invoke_______true_
     wasm.wasm_bindgen_498190774a7c61a___convert__closures_____invoke_______true_(arg0, arg1);
 }
 
-function wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_58872d5e7f618178___features__gen_WheelEvent__WheelEvent______true_(arg0, arg1, arg2) {
-    wasm.wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_58872d5e7f618178___features__gen_WheelEvent__WheelEvent______true_(arg0, arg1, arg2);
+function wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_42c06b0eefb0bb15___features__gen_WheelEvent__WheelEvent______true_(arg0, arg1, arg2) {
+    wasm.wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_42c06b0eefb0bb15___features__gen_WheelEvent__WheelEvent______true_(arg0, arg1, arg2);
 }
 
-function wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_58872d5e7f618178___features__gen_WheelEvent__WheelEvent______true__4(arg0, arg1, arg2) {
-    wasm.wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_58872d5e7f618178___features__gen_WheelEvent__WheelEvent______true__4(arg0, arg1, arg2);
+function wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_42c06b0eefb0bb15___features__gen_WheelEvent__WheelEvent______true__5(arg0, arg1, arg2) {
+    wasm.wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_42c06b0eefb0bb15___features__gen_WheelEvent__WheelEvent______true__5(arg0, arg1, arg2);
 }
 
-function wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_58872d5e7f618178___features__gen_WheelEvent__WheelEvent______true__5(arg0, arg1, arg2) {
-    wasm.wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_58872d5e7f618178___features__gen_WheelEvent__WheelEvent______true__5(arg0, arg1, arg2);
+function wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_42c06b0eefb0bb15___features__gen_WheelEvent__WheelEvent______true__6(arg0, arg1, arg2) {
+    wasm.wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_42c06b0eefb0bb15___features__gen_WheelEvent__WheelEvent______true__6(arg0, arg1, arg2);
 }
 
-function wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_58872d5e7f618178___features__gen_WheelEvent__WheelEvent______true__6(arg0, arg1, arg2) {
-    wasm.wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_58872d5e7f618178___features__gen_WheelEvent__WheelEvent______true__6(arg0, arg1, arg2);
+function wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_42c06b0eefb0bb15___features__gen_WheelEvent__WheelEvent______true__7(arg0, arg1, arg2) {
+    wasm.wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_42c06b0eefb0bb15___features__gen_WheelEvent__WheelEvent______true__7(arg0, arg1, arg2);
 }
 
-function wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_58872d5e7f618178___features__gen_WheelEvent__WheelEvent______true__7(arg0, arg1, arg2) {
-    wasm.wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_58872d5e7f618178___features__gen_WheelEvent__WheelEvent______true__7(arg0, arg1, arg2);
+function wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_42c06b0eefb0bb15___features__gen_WheelEvent__WheelEvent______true__8(arg0, arg1, arg2) {
+    wasm.wasm_bindgen_498190774a7c61a___convert__closures_____invoke___web_sys_42c06b0eefb0bb15___features__gen_WheelEvent__WheelEvent______true__8(arg0, arg1, arg2);
 }
 
 function wasm_bindgen_498190774a7c61a___convert__closures_____invoke___wasm_bindgen_498190774a7c61a___JsValue__core_11cf33297374e0b2___result__Result_____wasm_bindgen_498190774a7c61a___JsError___true_(arg0, arg1, arg2) {
@@ -2319,22 +2431,22 @@ function wasm_bindgen_498190774a7c61a___convert__closures_____invoke___wasm_bind
     }
 }
 
-function wasm_bindgen_498190774a7c61a___convert__closures_____invoke___wasm_bindgen_498190774a7c61a___sys__JsNullable_wgpu_7c1fdb1ca823c1d7___backend__webgpu__webgpu_sys__gen_GpuError__GpuError___core_11cf33297374e0b2___result__Result_____wasm_bindgen_498190774a7c61a___JsError___true_(arg0, arg1, arg2) {
-    const ret = wasm.wasm_bindgen_498190774a7c61a___convert__closures_____invoke___wasm_bindgen_498190774a7c61a___sys__JsNullable_wgpu_7c1fdb1ca823c1d7___backend__webgpu__webgpu_sys__gen_GpuError__GpuError___core_11cf33297374e0b2___result__Result_____wasm_bindgen_498190774a7c61a___JsError___true_(arg0, arg1, arg2);
+function wasm_bindgen_498190774a7c61a___convert__closures_____invoke___wasm_bindgen_498190774a7c61a___sys__JsNullable_wgpu_d12d36e341f3c2d8___backend__webgpu__webgpu_sys__gen_GpuError__GpuError___core_11cf33297374e0b2___result__Result_____wasm_bindgen_498190774a7c61a___JsError___true_(arg0, arg1, arg2) {
+    const ret = wasm.wasm_bindgen_498190774a7c61a___convert__closures_____invoke___wasm_bindgen_498190774a7c61a___sys__JsNullable_wgpu_d12d36e341f3c2d8___backend__webgpu__webgpu_sys__gen_GpuError__GpuError___core_11cf33297374e0b2___result__Result_____wasm_bindgen_498190774a7c61a___JsError___true_(arg0, arg1, arg2);
     if (ret[1]) {
         throw takeFromExternrefTable0(ret[0]);
     }
 }
 
-function wasm_bindgen_498190774a7c61a___convert__closures_____invoke___wasm_bindgen_498190774a7c61a___sys__JsNullable_wgpu_7c1fdb1ca823c1d7___backend__webgpu__webgpu_sys__gen_GpuError__GpuError___core_11cf33297374e0b2___result__Result_____wasm_bindgen_498190774a7c61a___JsError___true__8(arg0, arg1, arg2) {
-    const ret = wasm.wasm_bindgen_498190774a7c61a___convert__closures_____invoke___wasm_bindgen_498190774a7c61a___sys__JsNullable_wgpu_7c1fdb1ca823c1d7___backend__webgpu__webgpu_sys__gen_GpuError__GpuError___core_11cf33297374e0b2___result__Result_____wasm_bindgen_498190774a7c61a___JsError___true__8(arg0, arg1, arg2);
+function wasm_bindgen_498190774a7c61a___convert__closures_____invoke___wasm_bindgen_498190774a7c61a___sys__JsNullable_wgpu_d12d36e341f3c2d8___backend__webgpu__webgpu_sys__gen_GpuError__GpuError___core_11cf33297374e0b2___result__Result_____wasm_bindgen_498190774a7c61a___JsError___true__9(arg0, arg1, arg2) {
+    const ret = wasm.wasm_bindgen_498190774a7c61a___convert__closures_____invoke___wasm_bindgen_498190774a7c61a___sys__JsNullable_wgpu_d12d36e341f3c2d8___backend__webgpu__webgpu_sys__gen_GpuError__GpuError___core_11cf33297374e0b2___result__Result_____wasm_bindgen_498190774a7c61a___JsError___true__9(arg0, arg1, arg2);
     if (ret[1]) {
         throw takeFromExternrefTable0(ret[0]);
     }
 }
 
-function wasm_bindgen_498190774a7c61a___convert__closures_____invoke___wasm_bindgen_498190774a7c61a___sys__JsNullable_wgpu_7c1fdb1ca823c1d7___backend__webgpu__webgpu_sys__gen_GpuError__GpuError___core_11cf33297374e0b2___result__Result_____wasm_bindgen_498190774a7c61a___JsError___true__9(arg0, arg1, arg2) {
-    const ret = wasm.wasm_bindgen_498190774a7c61a___convert__closures_____invoke___wasm_bindgen_498190774a7c61a___sys__JsNullable_wgpu_7c1fdb1ca823c1d7___backend__webgpu__webgpu_sys__gen_GpuError__GpuError___core_11cf33297374e0b2___result__Result_____wasm_bindgen_498190774a7c61a___JsError___true__9(arg0, arg1, arg2);
+function wasm_bindgen_498190774a7c61a___convert__closures_____invoke___wasm_bindgen_498190774a7c61a___sys__JsNullable_wgpu_d12d36e341f3c2d8___backend__webgpu__webgpu_sys__gen_GpuError__GpuError___core_11cf33297374e0b2___result__Result_____wasm_bindgen_498190774a7c61a___JsError___true__10(arg0, arg1, arg2) {
+    const ret = wasm.wasm_bindgen_498190774a7c61a___convert__closures_____invoke___wasm_bindgen_498190774a7c61a___sys__JsNullable_wgpu_d12d36e341f3c2d8___backend__webgpu__webgpu_sys__gen_GpuError__GpuError___core_11cf33297374e0b2___result__Result_____wasm_bindgen_498190774a7c61a___JsError___true__10(arg0, arg1, arg2);
     if (ret[1]) {
         throw takeFromExternrefTable0(ret[0]);
     }
@@ -2414,6 +2526,9 @@ const __wbindgen_enum_GpuVertexFormat = ["uint8", "uint8x2", "uint8x4", "sint8",
 
 
 const __wbindgen_enum_GpuVertexStepMode = ["vertex", "instance"];
+
+
+const __wbindgen_enum_WorkerType = ["classic", "module"];
 
 function addToExternrefTable0(obj) {
     const idx = wasm.__externref_table_alloc();
