@@ -64,7 +64,10 @@ fn a_program_under_the_script_sees_no_avx512_and_no_vnni() {
         );
         return;
     }
-    assert!(plain.starts_with("avx512f=1"), "without the script: {plain}");
+    assert!(
+        plain.starts_with("avx512f=1"),
+        "without the script: {plain}"
+    );
     assert!(masked.status.success(), "{masked:?}");
     assert_eq!(masked_out, "avx512f=0 vnni=0");
     std::fs::remove_dir_all(&dir).ok();
