@@ -263,8 +263,10 @@ impl ControlLoop {
         models.resize_with(4, || None);
         // The loop reads d_tac, force and contact, never the maps (the map hub reconstructs
         // those itself at the clients' rate): no deformed surface or normals here.
-        let mut pipelines: Vec<TactilePipeline> =
-            models.into_iter().map(TactilePipeline::depth_only).collect();
+        let mut pipelines: Vec<TactilePipeline> = models
+            .into_iter()
+            .map(TactilePipeline::depth_only)
+            .collect();
         for (camera, pipeline) in devices.cameras.iter().zip(pipelines.iter_mut()) {
             let Some(reference) = camera.no_contact_reference() else {
                 continue;
