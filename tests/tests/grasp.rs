@@ -57,7 +57,11 @@ async fn a_force_tracking_grasp_picks_up_paper_on_the_simulated_lab() {
     for phase in [
         "approach", "descend", "close", "pinch", "squeeze", "lift", "hold",
     ] {
-        assert!(phases.contains(&phase), "phase {phase} missing: {phases:?}");
+        assert!(
+            phases.contains(&phase),
+            "phase {phase} missing: {phases:?}; the trial: {}",
+            record["verdict"]
+        );
     }
     assert_eq!(record["success"], true, "{record}");
     assert_eq!(record["sim_outcome"]["pinched"], true, "{record}");

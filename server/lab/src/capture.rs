@@ -6,7 +6,11 @@
 //! One thread serves every camera given to it. It wakes just after each frame boundary of the
 //! lab clock, takes each camera's newest frame into that camera's slot, and sleeps to the next
 //! boundary; the loop's [`CapturedCamera`] empties its slot without waiting. The thread runs
-//! as a worker (below the loop) and ends when the last [`CapturedCamera`] is dropped. On a
+//! at normal priority, as a real driver's capture thread does: below the loop and its
+//! real-time workers (slip, policy), level with the API and a browser on the same machine, so
+//! that the sim's rendering, which a real camera does not cost the PC, neither delays them
+//! nor starves the console (on a loaded machine a frame then comes late, as a real one
+//! would). It ends when the last [`CapturedCamera`] is dropped. On a
 //! stepped clock lab time moves only when the loop ticks: cameras are then read in the tick
 //! itself (see `compose::build`), never here.
 
@@ -15,8 +19,6 @@ use std::time::Duration;
 
 use parking_lot::Mutex;
 use pptac_devices::{DeviceError, DeviceInfo, Finger, LabClock, TactileCamera, TactileFrame};
-
-use crate::realtime::{ThreadRole, use_realtime_priority};
 
 /// How long after a frame boundary the thread looks for the frame, s: past the boundary
 /// whatever the sleep's rounding.
@@ -64,7 +66,6 @@ impl CaptureThread {
         std::thread::Builder::new()
             .name("pptac-capture".to_owned())
             .spawn(move || {
-                use_realtime_priority(ThreadRole::Worker("camera capture"));
                 self.run();
             })?;
         Ok(())
