@@ -261,12 +261,8 @@ impl ControlLoop {
         });
         let mut models = std::mem::take(&mut devices.sensor_models);
         models.resize_with(4, || None);
-        // The loop reads d_tac, force and contact, never the maps (the map hub reconstructs
-        // those itself at the clients' rate): no deformed surface or normals here.
-        let mut pipelines: Vec<TactilePipeline> = models
-            .into_iter()
-            .map(TactilePipeline::depth_only)
-            .collect();
+        let mut pipelines: Vec<TactilePipeline> =
+            models.into_iter().map(TactilePipeline::new).collect();
         for (camera, pipeline) in devices.cameras.iter().zip(pipelines.iter_mut()) {
             let Some(reference) = camera.no_contact_reference() else {
                 continue;
