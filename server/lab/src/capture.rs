@@ -88,10 +88,8 @@ impl CaptureThread {
                 return;
             }
             for (camera, slot) in &mut cameras {
-                let taken = match camera.latest_frame() {
-                    Ok(None) => continue,
-                    Ok(Some(frame)) => Ok(frame),
-                    Err(error) => Err(error),
+                let Some(taken) = camera.latest_frame().transpose() else {
+                    continue;
                 };
                 if let Some(slot) = slot.upgrade() {
                     *slot.lock() = Some(taken);

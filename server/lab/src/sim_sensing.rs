@@ -50,7 +50,7 @@ impl PipelineSensing {
         for finger in Finger::ALL {
             let model = sim_sensor_model(lab, finger)
                 .map_err(|error| format!("sensor model of {finger}: {error}"))?;
-            pipelines[finger.index()] = TactilePipeline::depth_only(Some(model));
+            pipelines[finger.index()] = TactilePipeline::depth_only(model);
         }
         let mut sensing = Self {
             world: lab.world().clone(),

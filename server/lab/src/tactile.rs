@@ -102,13 +102,11 @@ impl TactilePipeline {
         Self::with_outputs(model, false)
     }
 
-    /// A pipeline running `model` (or nothing, reporting zeros, without one) for its readings
-    /// and depth map only, without the deformed surface and its normal map
-    /// ([`Self::normal_map`] is `None`; the readings are the same, bit for bit): what a reader
-    /// of d_tac, force and contact needs, such as the control loop and the experiment
-    /// runner, for less work per contact pixel.
-    pub fn depth_only(model: Option<SensorModel>) -> Self {
-        Self::with_outputs(model, true)
+    /// A pipeline running `model` for its readings and depth map only, without the deformed
+    /// surface and its normal map ([`Self::normal_map`] is `None`): what a reader of d_tac and
+    /// contact needs, such as the experiment runner, for less work per contact pixel.
+    pub fn depth_only(model: SensorModel) -> Self {
+        Self::with_outputs(Some(model), true)
     }
 
     fn with_outputs(model: Option<SensorModel>, depth_only: bool) -> Self {

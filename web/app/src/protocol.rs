@@ -8,7 +8,7 @@
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use pptac_protocol::LabSnapshot;
 use pptac_protocol::maps::MapMessage;
-use pptac_render::{DepthMap, DomeProjection, SceneState, depth_colour};
+use pptac_render::{DEPTH_COLOUR_SATURATES_MM, DepthMap, DomeProjection, SceneState, depth_colour};
 
 /// Puts a map onto its dome in the scene.
 pub fn apply_map(scene: &mut SceneState, map: &MapMessage) {
@@ -66,8 +66,6 @@ pub struct DepthPalette {
     colours: Vec<[u8; 4]>,
 }
 
-/// Depth at and beyond which the colour map no longer changes, mm.
-const PALETTE_SATURATES_MM: f32 = 2.0;
 /// Most entries a palette holds (a scale finer than 2 mm / this is sampled only this far).
 const PALETTE_MAX_ENTRIES: usize = 1 << 16;
 
@@ -95,7 +93,7 @@ impl DepthPalette {
     fn rebuild(&mut self, scale_mm: f32) {
         let usable = scale_mm.is_finite() && scale_mm > 0.0;
         self.scale_mm = if usable { scale_mm } else { 1.0 };
-        let entries = ((PALETTE_SATURATES_MM / self.scale_mm).ceil() as usize + 1)
+        let entries = ((DEPTH_COLOUR_SATURATES_MM / self.scale_mm).ceil() as usize + 1)
             .clamp(2, PALETTE_MAX_ENTRIES);
         self.colours = (0..entries)
             .map(|units| {

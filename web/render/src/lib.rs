@@ -21,8 +21,8 @@ pub use gpu::GpuScene;
 pub use headless::{HeadlessRenderer, MAX_SIDE, RenderError, render_png};
 pub use model::{ModelError, RobotModel};
 pub use scene::{
-    DepthMap, DomeProjection, DomeState, SENSOR_NAMES, Scene, SceneBuilder, SceneState,
-    depth_colour,
+    DEPTH_COLOUR_SATURATES_MM, DepthMap, DomeProjection, DomeState, SENSOR_NAMES, Scene,
+    SceneBuilder, SceneState, depth_colour,
 };
 
 pub use wgpu;

@@ -125,6 +125,9 @@ impl Default for SceneState {
     }
 }
 
+/// Depth at and beyond which [`depth_colour`] no longer changes, mm (its last stop).
+pub const DEPTH_COLOUR_SATURATES_MM: f32 = 2.0;
+
 /// Colour of an undeformed dome and the colour map of indentation depth (mm -> linear RGB).
 pub fn depth_colour(depth_mm: f32) -> [f32; 4] {
     const STOPS: [(f32, [f32; 3]); 5] = [
@@ -132,7 +135,7 @@ pub fn depth_colour(depth_mm: f32) -> [f32; 4] {
         (0.15, [0.35, 0.65, 0.95]),
         (0.6, [0.15, 0.8, 0.45]),
         (1.2, [0.98, 0.85, 0.1]),
-        (2.0, [0.9, 0.12, 0.08]),
+        (DEPTH_COLOUR_SATURATES_MM, [0.9, 0.12, 0.08]),
     ];
     let depth = if depth_mm.is_finite() { depth_mm } else { 0.0 };
     let mut colour = STOPS[STOPS.len() - 1].1;
