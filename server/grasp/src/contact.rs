@@ -26,18 +26,50 @@ pub fn rotate_about_point(
 }
 
 /// The rotation that brings the free fingertips down towards the surface, or `None` when
-/// the geometry gives no usable axis (e.g. the free centroid straight above the pivot).
+/// the geometry gives no usable axis (no free fingertip, or every one straight above the
+/// contact or on the two contacts' line).
 ///
 /// With one contact (`second_contact_world_m` = `None`) the axis is the paper's: `R_z(90
-/// deg)` applied to the horizontal direction from the contact to the free centroid. With two
-/// contacts it is the line through both. The sign is chosen so that the free centroid moves
-/// down; the returned axis turns the hand by a positive angle.
+/// deg)` applied to the horizontal direction from the contact to the free fingertips'
+/// centroid. With two contacts it is the line through both. The sign is chosen so that the
+/// centroid moves down; the returned axis turns the hand by a positive angle.
+///
+/// Where the centroid gives no direction it is replaced by the lowest free fingertip that
+/// does (the nearest to a third contact). That happens with this hand when the thumb and the
+/// middle fingertip touch first: the index and ring fingertips sit either side of the middle
+/// one, so their centroid is on the line through the two contacts and turning about it
+/// lowers one exactly as much as it raises the other.
 pub fn rotation_direction(
     first_contact_world_m: &Point3<f64>,
     second_contact_world_m: Option<&Point3<f64>>,
-    free_centroid_world_m: &Point3<f64>,
+    free_fingertips_world_m: &[Point3<f64>],
 ) -> Option<Unit<Vector3<f64>>> {
-    let lever = free_centroid_world_m - first_contact_world_m;
+    if free_fingertips_world_m.is_empty() {
+        return None;
+    }
+    let centroid = Point3::from(
+        free_fingertips_world_m
+            .iter()
+            .map(|p| p.coords)
+            .sum::<Vector3<f64>>()
+            / free_fingertips_world_m.len() as f64,
+    );
+    let mut lowest_first = free_fingertips_world_m.to_vec();
+    lowest_first.sort_by(|a, b| a.z.total_cmp(&b.z));
+    std::iter::once(centroid)
+        .chain(lowest_first)
+        .find_map(|target| {
+            direction_lowering(first_contact_world_m, second_contact_world_m, &target)
+        })
+}
+
+/// The axis through the contact(s) that lowers `target_world_m`, if one does.
+fn direction_lowering(
+    first_contact_world_m: &Point3<f64>,
+    second_contact_world_m: Option<&Point3<f64>>,
+    target_world_m: &Point3<f64>,
+) -> Option<Unit<Vector3<f64>>> {
+    let lever = target_world_m - first_contact_world_m;
     let axis = match second_contact_world_m {
         None => {
             let horizontal = Vector3::new(lever.x, lever.y, 0.0);
@@ -48,7 +80,7 @@ pub fn rotation_direction(
         Some(second) => second - first_contact_world_m,
     };
     let axis = Unit::try_new(axis, 1e-9)?;
-    // d(centroid)/d(angle) = axis x lever: its z must be negative (the centroid goes down).
+    // d(target)/d(angle) = axis x lever: its z must be negative (the target goes down).
     let descent = axis.cross(&lever).z;
     if descent.abs() < 1e-9 {
         return None;
@@ -65,7 +97,7 @@ mod tests {
         let wrist = Isometry3::translation(0.0, 0.0, 0.1);
         let pivot = Point3::new(0.05, 0.0, 0.0);
         let free = Point3::new(-0.05, 0.02, 0.01);
-        let axis = rotation_direction(&pivot, None, &free).unwrap();
+        let axis = rotation_direction(&pivot, None, &[free]).unwrap();
         // R_z(90 deg) of the horizontal lever: perpendicular to it, horizontal.
         assert!(axis.z.abs() < 1e-12);
         assert!(axis.dot(&Vector3::new(-0.1, 0.02, 0.0)).abs() < 1e-12);
@@ -82,7 +114,7 @@ mod tests {
         let first = Point3::new(0.0, 0.0, 0.0);
         let second = Point3::new(0.0, 0.06, 0.0);
         let free = Point3::new(0.05, 0.03, 0.004);
-        let axis = rotation_direction(&first, Some(&second), &free).unwrap();
+        let axis = rotation_direction(&first, Some(&second), &[free]).unwrap();
         assert!((axis.into_inner().abs() - Vector3::y()).norm() < 1e-12);
         let wrist = Isometry3::identity();
         let turned = rotate_about_point(&wrist, &first, &axis, 0.05);
@@ -94,6 +126,32 @@ mod tests {
     fn no_axis_when_the_free_fingers_are_straight_above() {
         let first = Point3::new(0.0, 0.0, 0.0);
         let free = Point3::new(0.0, 0.0, 0.02);
-        assert!(rotation_direction(&first, None, &free).is_none());
+        assert!(rotation_direction(&first, None, &[free]).is_none());
+        assert!(rotation_direction(&first, None, &[]).is_none());
+    }
+
+    /// The hand's fingertips at the nominal pinch pose (thumb, then index, middle, ring in a
+    /// row 45.45 mm apart), thumb and middle touching: the index/ring centroid is the middle
+    /// fingertip itself, on the axis, so the lower of the two decides.
+    #[test]
+    fn thumb_and_middle_first_turn_towards_the_lower_neighbour() {
+        let thumb = Point3::new(0.1146, 0.0443, 0.0);
+        let middle = Point3::new(0.0, 0.0, 0.0);
+        for (index_z_m, ring_z_m) in [(0.002, 0.003), (0.003, 0.002)] {
+            let index = Point3::new(0.0, 0.04545, index_z_m);
+            let ring = Point3::new(0.0, -0.04545, ring_z_m);
+            let free = [index, ring];
+            for (first, second) in [(thumb, middle), (middle, thumb)] {
+                let axis = rotation_direction(&first, Some(&second), &free)
+                    .expect("an axis from the lower free fingertip");
+                let turned = rotate_about_point(&Isometry3::identity(), &first, &axis, 0.05);
+                let lower = if index_z_m < ring_z_m { index } else { ring };
+                assert!(
+                    (turned * lower).z < lower.z,
+                    "the lower free fingertip goes down"
+                );
+                assert!((turned * second - second).norm() < 1e-12);
+            }
+        }
     }
 }

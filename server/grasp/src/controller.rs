@@ -297,10 +297,12 @@ impl GraspController {
             return;
         }
         let Some(axis) = self.rotation_axis() else {
-            self.abort(
-                now,
-                "no rotation axis: the free fingertips are above the contact",
+            let touching: Vec<&str> = self.contacts.iter().map(|f| f.name()).collect();
+            let reason = format!(
+                "no rotation axis: every free fingertip is straight above the contact or on the line through the contacts ({})",
+                touching.join(", ")
             );
+            self.abort(now, reason);
             return;
         };
         let angle = self.settings.rotate_speed_rad_s * tick.dt_s;
@@ -486,12 +488,7 @@ impl GraspController {
             .filter(|f| !self.contacts.contains(f))
             .map(|&f| self.contact_point(f))
             .collect();
-        if free.is_empty() {
-            return None;
-        }
-        let centroid =
-            Point3::from(free.iter().map(|p| p.coords).sum::<Vector3<f64>>() / free.len() as f64);
-        rotation_direction(&self.pivot_world_m[0], self.pivot_world_m.get(1), &centroid)
+        rotation_direction(&self.pivot_world_m[0], self.pivot_world_m.get(1), &free)
     }
 
     fn start_closing(&mut self, observation: &GraspObservation<'_>, command: &mut GraspCommand) {
@@ -662,5 +659,58 @@ mod tests {
             "the press lowers the wrist"
         );
         assert_eq!(tick(&mut controller, &mut command, target_mm), Phase::Close);
+    }
+
+    /// Thumb first, then the middle fingertip: the index and ring fingertips' centroid is on
+    /// the line through those two contacts at the nominal pinch pose, and the controller
+    /// turns towards the lower of them instead of giving up.
+    #[test]
+    fn thumb_then_middle_contact_still_gives_a_rotation_axis() {
+        let kinematics = Arc::new(HandKinematics::pptac().unwrap());
+        let q_rad = pptac_synth::PinchMotion::nominal(&kinematics).initial_q_rad;
+        let settings = GraspSettings {
+            approach_s: 0.0,
+            ..GraspSettings::default()
+        };
+        let mut controller =
+            GraspController::new(settings, kinematics, Box::new(Still), true, None, [0.0; 2]);
+        let world_from_wrist = Isometry3::translation(0.0, 0.0, 0.13);
+        let mut command = GraspCommand {
+            joint_goal_rad: q_rad,
+            world_from_wrist,
+        };
+        let mut time_s = 0.0;
+        let mut tick = |controller: &mut GraspController, command: &mut GraspCommand, depth_mm| {
+            time_s += 1.0 / 120.0;
+            let observation = GraspObservation {
+                time_s,
+                q_rad: &q_rad,
+                world_from_wrist: &world_from_wrist,
+                deformation_depth_mm: depth_mm,
+                p_slip: [None; 4],
+                slip: [false; 4],
+            };
+            controller.tick(&observation, command);
+            controller.phase().clone()
+        };
+        tick(&mut controller, &mut command, [0.0; 4]);
+        let thumb = [0.3, 0.0, 0.0, 0.0];
+        let thumb_and_middle = [0.3, 0.0, 0.3, 0.0];
+        assert_eq!(
+            tick(&mut controller, &mut command, thumb),
+            Phase::RotateAboutContact
+        );
+        assert_eq!(
+            tick(&mut controller, &mut command, thumb_and_middle),
+            Phase::RotateAboutAxis
+        );
+        let before = command.world_from_wrist;
+        assert_eq!(
+            tick(&mut controller, &mut command, thumb_and_middle),
+            Phase::RotateAboutAxis,
+            "{:?}",
+            controller.verdict()
+        );
+        assert!(command.world_from_wrist.rotation.angle_to(&before.rotation) > 0.0);
     }
 }
