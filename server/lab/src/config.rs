@@ -30,6 +30,8 @@ pub struct LabConfig {
     pub sim: SimLabConfig,
     /// Slip detection.
     pub slip: SlipConfig,
+    /// The live lab's policy inference.
+    pub policy: PolicyConfig,
     /// Recordings' disk budget.
     pub recordings: RecordingsConfig,
 }
@@ -53,6 +55,23 @@ impl Default for RecordingsConfig {
             max_total_gb: 50.0,
             min_free_gb: 2.0,
         }
+    }
+}
+
+/// How the live lab runs the policy (`[policy]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields, default)]
+pub struct PolicyConfig {
+    /// ONNX Runtime threads for the policy's denoising loop, 1 or 2. Two spin-wait between
+    /// operators: faster on a CPU without VNNI, but they hold both cores while a prediction
+    /// runs, and the simulated lab's loop then overruns now and then (docs/policy.md).
+    pub threads: usize,
+}
+
+impl Default for PolicyConfig {
+    fn default() -> Self {
+        Self { threads: 1 }
     }
 }
 
@@ -356,6 +375,7 @@ impl LabConfig {
             "",
         )?;
         within("server.max_websockets", server.max_websockets, 1..=1000, "")?;
+        within("policy.threads", self.policy.threads, 1..=2, "")?;
         within(
             "server.header_read_timeout_s",
             server.header_read_timeout_s,
@@ -475,5 +495,11 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(error.contains("sim.sheet.layers"), "{error}");
+        let error = LabConfig::parse("[policy]\nthreads = 3\n", "lab.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("policy.threads"), "{error}");
+        let config = LabConfig::parse("[policy]\nthreads = 2\n", "lab.toml").unwrap();
+        assert_eq!(config.policy.threads, 2);
     }
 }

@@ -923,7 +923,8 @@ mod tests {
         let data = std::env::temp_dir().join(format!("pptac-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&data);
         let experiments = Arc::new(Experiments::new(&data));
-        let models = Arc::new(crate::load_trial_models().unwrap());
+        let models =
+            Arc::new(crate::load_trial_models(pptac_policy::PolicyOptions::default()).unwrap());
         let started = experiments.start(request, models).unwrap();
         let record = loop {
             let record = experiments.load(&started.id).unwrap();
@@ -961,7 +962,7 @@ mod tests {
         assert_eq!((a0.seed, a1.seed), (b0.seed, b1.seed));
         assert_eq!(a0.controller, "force_tracking");
         assert_eq!(b1.controller, "open_loop");
-        let models = crate::load_trial_models().unwrap();
+        let models = crate::load_trial_models(pptac_policy::PolicyOptions::default()).unwrap();
         for index in [1, 2] {
             let again = replay_trial(&record, index, &models).unwrap();
             assert_eq!(again, record.trials[index], "trial {index} replays exactly");
@@ -999,7 +1000,7 @@ mod tests {
         let plan = plan_of(&request);
         assert_eq!(plan.sensing, Sensing::Pipeline);
         let slices = shard_slices(&plan.cells, plan.trials, Shard::WHOLE);
-        let models = crate::load_trial_models().unwrap();
+        let models = crate::load_trial_models(pptac_policy::PolicyOptions::default()).unwrap();
         let run = |slices: &[Slice]| {
             let trials = Mutex::new(Vec::new());
             let keep = |_: usize, _: &TrialCounts, trial: &ExperimentTrial| {
@@ -1020,7 +1021,7 @@ mod tests {
 
     /// The plan of `request` with the committed models' kinematics.
     fn plan_of(request: &ExperimentRequest) -> Plan {
-        let models = crate::load_trial_models().unwrap();
+        let models = crate::load_trial_models(pptac_policy::PolicyOptions::default()).unwrap();
         prepare(request, &models).unwrap().1
     }
 

@@ -100,15 +100,24 @@ pub struct RunningLab {
     pub loop_thread: JoinHandle<()>,
 }
 
-/// The trial models: the hand's kinematics and the committed policies.
-pub fn load_trial_models() -> Result<TrialModels, StartError> {
+/// The trial models: the hand's kinematics and the committed policies, run with `policy`.
+pub fn load_trial_models(policy: pptac_policy::PolicyOptions) -> Result<TrialModels, StartError> {
     Ok(TrialModels {
         kinematics: Arc::new(
             pptac_kinematics::HandKinematics::pptac()
                 .map_err(|error| StartError::Kinematics(error.to_string()))?,
         ),
-        policies: trials::PolicyModels::load(),
+        policies: trials::PolicyModels::load(policy),
     })
+}
+
+/// How the live lab runs its policy (the lab file's `[policy]`).
+fn live_policy_options(config: &pptac_lab::config::PolicyConfig) -> pptac_policy::PolicyOptions {
+    pptac_policy::PolicyOptions {
+        intra_threads: config.threads,
+        spinning: config.threads > 1,
+        ..pptac_policy::PolicyOptions::default()
+    }
 }
 
 impl Services {
@@ -135,7 +144,7 @@ impl Services {
             std::time::Duration::from_millis(config.control_loop.watchdog_ms),
         )
         .map_err(StartError::Loop)?;
-        let models = Arc::new(load_trial_models()?);
+        let models = Arc::new(load_trial_models(live_policy_options(&config.policy))?);
         let maps = Arc::new(maps::MapHub::new(
             handle.clone(),
             lab.sim.clone(),

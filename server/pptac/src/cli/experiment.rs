@@ -125,7 +125,9 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
         .data
         .clone()
         .unwrap_or_else(pptac_services::store::default_data_dir);
-    let models = Arc::new(pptac_services::load_trial_models()?);
+    let models = Arc::new(pptac_services::load_trial_models(
+        pptac_policy::PolicyOptions::default(),
+    )?);
     if let Some(shard) = args.shard {
         let out = args.shard_out.clone().unwrap_or_else(|| {
             data.join("experiments/shards")
@@ -266,7 +268,7 @@ fn replay(args: &ReplayArgs) -> anyhow::Result<()> {
             .unwrap_or_else(pptac_services::store::default_data_dir);
         Experiments::new(&data).load(&args.experiment)?
     };
-    let models = pptac_services::load_trial_models()?;
+    let models = pptac_services::load_trial_models(pptac_policy::PolicyOptions::default())?;
     let again = pptac_services::experiments::replay_trial(&record, args.trial, &models)?;
     let kept = &record.trials[args.trial];
     eprintln!(

@@ -249,7 +249,7 @@ mod tests {
     }
 
     fn models() -> Arc<TrialModels> {
-        Arc::new(crate::load_trial_models().unwrap())
+        Arc::new(crate::load_trial_models(pptac_policy::PolicyOptions::default()).unwrap())
     }
 
     /// The record as JSON without what differs between runs (`id`, `elapsed_s`).

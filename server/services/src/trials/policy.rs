@@ -17,9 +17,9 @@ pub struct PolicyModels {
 }
 
 impl PolicyModels {
-    /// Loads both committed models (int8 when present: the faster); failures are kept as
-    /// reasons, so the console runs without them.
-    pub fn load() -> Self {
+    /// Loads both committed models (int8 when present: the faster) to run with `options`;
+    /// failures are kept as reasons, so the console runs without them.
+    pub fn load(options: PolicyOptions) -> Self {
         let load = |name: &str| -> Result<Arc<Mutex<PolicyRunner>>, String> {
             let int8 = pptac_policy::bench::committed_model(name, true);
             let path = if int8.is_file() {
@@ -27,7 +27,7 @@ impl PolicyModels {
             } else {
                 pptac_policy::bench::committed_model(name, false)
             };
-            PolicyRunner::load(&path, PolicyOptions::default())
+            PolicyRunner::load(&path, options)
                 .map(|runner| Arc::new(Mutex::new(runner)))
                 .map_err(|error| format!("policy `{name}` unavailable: {error}"))
         };

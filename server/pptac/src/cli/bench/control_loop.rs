@@ -36,6 +36,8 @@ pub struct LoopBench {
     pub client_rate_hz: f64,
     /// Control-loop rate, Hz.
     pub rate_hz: f64,
+    /// The policy's ONNX Runtime threads in the trials phase (`[policy] threads`).
+    pub policy_threads: usize,
 }
 
 /// The loop's timing over a phase and what the process used meanwhile.
@@ -185,6 +187,7 @@ pub fn run(bench: LoopBench) -> anyhow::Result<()> {
     let mut config = LabConfig::default();
     config.control_loop.rate_hz = bench.rate_hz;
     config.server.max_ws_rate_hz = bench.client_rate_hz.max(30.0);
+    config.policy.threads = bench.policy_threads;
     config.validate().map_err(anyhow::Error::msg)?;
     let lab = BenchLab::start(config, "loop")?;
     let handle = lab.services.lab.clone();

@@ -11,7 +11,7 @@ use pptac_services::experiments::{ExperimentRequest, run_shard};
 /// pipeline, the slip network) and with the oracle's; prints trials per second per
 /// controller and in all for each.
 pub fn run(trials_per_cell: u32, threads: Option<usize>) -> anyhow::Result<()> {
-    let models = pptac_services::load_trial_models()?;
+    let models = pptac_services::load_trial_models(pptac_policy::PolicyOptions::default())?;
     println!(
         "experiment runner, default protocol, {trials_per_cell} trial(s) per cell, worker threads: {}",
         threads.map_or_else(|| "one per core".to_owned(), |n| n.to_string())

@@ -32,6 +32,10 @@ pub enum BenchCommand {
         /// Control-loop rate, Hz.
         #[arg(long, default_value_t = 120.0)]
         rate_hz: f64,
+        /// The policy's ONNX Runtime threads in the trials phase, 1 or 2 (the lab file's
+        /// `[policy] threads`; 2 spin-wait).
+        #[arg(long, default_value_t = 1)]
+        policy_threads: usize,
     },
     /// Grasp-motion synthesis: trajectories/s, loss distribution, solver against SGD.
     Synth {
@@ -90,11 +94,13 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
             clients,
             client_rate_hz,
             rate_hz,
+            policy_threads,
         } => control_loop::run(control_loop::LoopBench {
             seconds,
             clients,
             client_rate_hz,
             rate_hz,
+            policy_threads,
         }),
         BenchCommand::Synth {
             trajectories,
