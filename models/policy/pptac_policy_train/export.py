@@ -22,6 +22,8 @@ from pathlib import Path
 import numpy as np
 import onnx
 import onnxruntime as ort
+from onnx import numpy_helper
+from onnx.reference import ReferenceEvaluator
 import torch
 from onnxruntime.quantization import QuantType, quantize_dynamic
 
@@ -63,6 +65,33 @@ def export_onnx(model: Denoiser, path: Path, args) -> None:
         input_names=INPUTS, output_names=OUTPUTS,
         dynamic_shapes=tuple({0: batch} for _ in INPUTS))
     program.save(str(path), external_data=False)
+    onnx.save(fold_weight_ops(onnx.load(path)), path)
+
+
+def fold_weight_ops(model: onnx.ModelProto) -> onnx.ModelProto:
+    """Replaces every node computed from initializers alone by its result.
+
+    The exporter leaves some weight arithmetic in the graph (the last layer's packed
+    projection split into its query and key/value parts, transposes); quantize_dynamic
+    quantises only matrix products whose weight is an initializer.
+    """
+    graph = model.graph
+    values = {init.name: numpy_helper.to_array(init) for init in graph.initializer}
+    folded = []
+    for node in graph.node:
+        inputs = [name for name in node.input if name]
+        if inputs and all(name in values for name in inputs):
+            results = ReferenceEvaluator(node).run(None, {name: values[name] for name in inputs})
+            for name, value in zip(node.output, results):
+                values[name] = value
+                graph.initializer.append(numpy_helper.from_array(value, name))
+            folded.append(node)
+    for node in folded:
+        graph.node.remove(node)
+    used = {name for node in graph.node for name in node.input} | {o.name for o in graph.output}
+    for init in [init for init in graph.initializer if init.name not in used]:
+        graph.initializer.remove(init)
+    return model
 
 
 def quantise(fp32_path: Path, int8_path: Path) -> None:
@@ -72,7 +101,14 @@ def quantise(fp32_path: Path, int8_path: Path) -> None:
     del model.graph.value_info[:]
     clean = int8_path.with_suffix(".clean.onnx")
     onnx.save(model, clean)
-    quantize_dynamic(clean, int8_path, weight_type=QuantType.QInt8)
+    # The state's input projection (152 -> width) stays float: quantised, it alone moves the
+    # predicted joint angles by 0.0007 rad more (0.0032 against fp32 instead of 0.0025), for
+    # 2 % of the multiply-adds.
+    shapes = {init.name: tuple(init.dims) for init in model.graph.initializer}
+    input_projection = [node.name for node in model.graph.node if node.op_type == "MatMul"
+                        and shapes.get(node.input[1], ())[:1] == (STATE_DIM,)]
+    quantize_dynamic(clean, int8_path, weight_type=QuantType.QInt8,
+                     nodes_to_exclude=input_projection)
     clean.unlink()
 
 

@@ -69,6 +69,24 @@ def sinusoidal(value: torch.Tensor, dims: int, max_period: float) -> torch.Tenso
     return torch.cat([torch.sin(angles), torch.cos(angles)], dim=-1)
 
 
+def encoder_layer_for_queries(layer: nn.TransformerEncoderLayer, tokens: torch.Tensor,
+                              first_query: int) -> torch.Tensor:
+    """`layer(tokens)[:, first_query:]` without the work for the other tokens' outputs.
+
+    A pre-norm encoder layer's output for a token needs every token's keys and values but
+    only that token's query, attention output projection and feed-forward. The last layer's
+    outputs are read only for the five future tokens, so computing them alone is the same
+    function with 10 % fewer multiply-adds per denoiser call (the int8 loop's cost on CPUs
+    without VNNI, docs/policy.md). Batch-first, norm_first layers only (the ones built here).
+    """
+    normed = layer.norm1(tokens)
+    queries = normed[:, first_query:]
+    attended = layer.self_attn(queries, normed, normed, need_weights=False)[0]
+    x = tokens[:, first_query:] + layer.dropout1(attended)
+    feed_forward = layer.linear2(layer.dropout(layer.activation(layer.linear1(layer.norm2(x)))))
+    return x + layer.dropout2(feed_forward)
+
+
 class Denoiser(nn.Module):
     """x0-predicting denoiser; `mean`/`std` [152] are the dataset statistics (buffers)."""
 
@@ -127,9 +145,10 @@ class Denoiser(nn.Module):
             self.state_in(self.normalise(prefix_state)),
             self.state_in(x_t),
         ], dim=1) + self.position
-        for layer in self.layers:
+        for layer in self.layers[:-1]:
             tokens = layer(tokens)
-        x0 = self.state_out(self.norm(tokens[:, 1 + PREFIX:]))
+        future_tokens = encoder_layer_for_queries(self.layers[-1], tokens, 1 + PREFIX)
+        x0 = self.state_out(self.norm(future_tokens))
         return x0, self.denormalise_future(x0, prefix_state)
 
     def parameter_count(self) -> int:
