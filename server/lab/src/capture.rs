@@ -10,7 +10,11 @@
 //! real-time workers (slip, policy), level with the API and a browser on the same machine, so
 //! that the sim's rendering, which a real camera does not cost the PC, neither delays them
 //! nor starves the console (on a loaded machine a frame then comes late, as a real one
-//! would). It ends when the last [`CapturedCamera`] is dropped. On a
+//! would). Only while it holds the sim world's lock, which the loop also takes to step the
+//! hand and the arm, does it run at the workers' real-time priority (a priority ceiling):
+//! a worker preempting it there would make the loop wait for the lock as long as the worker
+//! runs (measured with two spinning policy threads: ticks of 17-28 ms). It ends when the
+//! last [`CapturedCamera`] is dropped. On a
 //! stepped clock lab time moves only when the loop ticks: cameras are then read in the tick
 //! itself (see `compose::build`), never here.
 
@@ -20,6 +24,8 @@ use std::time::Duration;
 use parking_lot::Mutex;
 use pptac_devices::{DeviceError, DeviceInfo, Finger, LabClock, TactileCamera, TactileFrame};
 
+use crate::realtime;
+
 /// How long after a frame boundary the thread looks for the frame, s: past the boundary
 /// whatever the sleep's rounding.
 const AFTER_BOUNDARY_S: f64 = 2e-4;
@@ -27,14 +33,40 @@ const AFTER_BOUNDARY_S: f64 = 2e-4;
 /// What the capture thread last took from a camera and the loop has not yet collected.
 type Slot = Mutex<Option<Result<TactileFrame, DeviceError>>>;
 
-/// The cameras to read on one capture thread, gathered before it starts.
-pub struct CaptureThread {
-    clock: Arc<LabClock>,
-    frame_rate_hz: f64,
-    cameras: Vec<(Box<dyn TactileCamera>, Arc<Slot>)>,
+/// A camera whose frame is made in two steps: [`expose`](Self::expose) holds a lock the
+/// control loop also takes, [`develop`](Self::develop) none (the simulated R-Tacs: the world's
+/// lock, then the rendering on a copy).
+pub trait ExposingCamera: TactileCamera + 'static {
+    /// What `expose` hands to `develop`.
+    type Exposure;
+
+    /// The locked step of the newest frame; `Ok(None)` when no new frame is due.
+    fn expose(&mut self) -> Result<Option<Self::Exposure>, DeviceError>;
+
+    /// The frame, from its exposure, without the lock.
+    fn develop(&mut self, exposure: Self::Exposure) -> TactileFrame;
 }
 
-impl CaptureThread {
+impl ExposingCamera for pptac_sim::SimCamera {
+    type Exposure = pptac_sim::Exposure;
+
+    fn expose(&mut self) -> Result<Option<Self::Exposure>, DeviceError> {
+        pptac_sim::SimCamera::expose(self)
+    }
+
+    fn develop(&mut self, exposure: Self::Exposure) -> TactileFrame {
+        pptac_sim::SimCamera::develop(self, exposure)
+    }
+}
+
+/// The cameras to read on one capture thread, gathered before it starts.
+pub struct CaptureThread<C: ExposingCamera> {
+    clock: Arc<LabClock>,
+    frame_rate_hz: f64,
+    cameras: Vec<(C, Arc<Slot>)>,
+}
+
+impl<C: ExposingCamera> CaptureThread<C> {
     /// A capture thread that will read its cameras at each frame boundary of `frame_rate_hz`
     /// frames per second on `clock`.
     pub fn new(clock: Arc<LabClock>, frame_rate_hz: f64) -> Self {
@@ -46,7 +78,7 @@ impl CaptureThread {
     }
 
     /// Hands `camera` to the thread; the loop reads it through the answer.
-    pub fn add(&mut self, camera: Box<dyn TactileCamera>) -> CapturedCamera {
+    pub fn add(&mut self, camera: C) -> CapturedCamera {
         let slot = Arc::new(Slot::new(None));
         let captured = CapturedCamera {
             sensor: camera.sensor(),
@@ -77,18 +109,25 @@ impl CaptureThread {
             frame_rate_hz,
             cameras,
         } = self;
-        let mut cameras: Vec<(Box<dyn TactileCamera>, Weak<Slot>)> = cameras
+        let mut cameras: Vec<(C, Weak<Slot>)> = cameras
             .into_iter()
             .map(|(camera, slot)| (camera, Arc::downgrade(&slot)))
             .collect();
+        let mut ceiling = realtime::LockCeiling::default();
         loop {
             // A camera whose handle is gone is closed here; the thread ends with the last.
             cameras.retain(|(_, slot)| slot.strong_count() > 0);
             if cameras.is_empty() {
                 return;
             }
-            for (camera, slot) in &mut cameras {
-                let Some(taken) = camera.latest_frame().transpose() else {
+            ceiling.raise();
+            let exposures: Vec<_> = cameras
+                .iter_mut()
+                .map(|(camera, _)| camera.expose().transpose())
+                .collect();
+            ceiling.lower();
+            for ((camera, slot), exposure) in cameras.iter_mut().zip(exposures) {
+                let Some(taken) = exposure.map(|exposed| exposed.map(|e| camera.develop(e))) else {
                     continue;
                 };
                 if let Some(slot) = slot.upgrade() {
@@ -158,22 +197,34 @@ mod tests {
         }
 
         fn latest_frame(&mut self) -> Result<Option<TactileFrame>, DeviceError> {
+            Ok(self.expose()?.map(|exposure| self.develop(exposure)))
+        }
+    }
+
+    impl ExposingCamera for SlowCamera {
+        type Exposure = ();
+
+        fn expose(&mut self) -> Result<Option<()>, DeviceError> {
             if self.fail.load(Ordering::Acquire) {
                 return Err(DeviceError::Disconnected {
                     device: "camera:index".to_owned(),
                     reason: "unplugged".to_owned(),
                 });
             }
+            Ok(Some(()))
+        }
+
+        fn develop(&mut self, (): ()) -> TactileFrame {
             std::thread::sleep(Duration::from_millis(5));
             let sequence = self.made.fetch_add(1, Ordering::AcqRel) + 1;
-            Ok(Some(TactileFrame {
+            TactileFrame {
                 sensor: Finger::Index,
                 sequence,
                 captured_at: pptac_devices::LabTime(0),
                 width: 1,
                 height: 1,
                 pixels: vec![0u8].into(),
-            }))
+            }
         }
     }
 
@@ -193,10 +244,10 @@ mod tests {
         let made = Arc::new(AtomicU64::new(0));
         let fail = Arc::new(std::sync::atomic::AtomicBool::new(false));
         let mut capture = CaptureThread::new(Arc::new(LabClock::wall()), 200.0);
-        let mut camera = capture.add(Box::new(SlowCamera {
+        let mut camera = capture.add(SlowCamera {
             made: made.clone(),
             fail: fail.clone(),
-        }));
+        });
         assert_eq!(camera.sensor(), Finger::Index);
         assert_eq!(camera.info().address, "slow");
         capture.spawn().expect("capture thread");

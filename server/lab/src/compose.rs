@@ -114,10 +114,10 @@ pub fn build(config: &LabConfig) -> Result<Lab, BuildError> {
                 let model = sim_sensor_model(sim, finger)
                     .device(format!("camera {finger}"), "default sensor model")?;
                 sensor_models.push(Some(model));
-                let camera = Box::new(sim.camera(finger));
+                let camera = sim.camera(finger);
                 cameras.push(match capture.as_mut() {
                     Some(capture) => Box::new(capture.add(camera)),
-                    None => camera,
+                    None => Box::new(camera),
                 });
             }
             CameraConfig::V4l2 { v4l2 } => {

@@ -531,6 +531,28 @@ impl TactileCamera for SimCamera {
     }
 
     fn latest_frame(&mut self) -> Result<Option<TactileFrame>, DeviceError> {
+        Ok(self.expose()?.map(|exposure| self.develop(exposure)))
+    }
+}
+
+/// What a simulated camera took for one frame while holding the world's lock; the rest of
+/// the frame is made without it ([`SimCamera::develop`]).
+pub struct Exposure {
+    frame_index: u64,
+    captured_at: LabTime,
+    slip: SheetSlip,
+    /// A copy of the world when the dome touches (its field takes milliseconds to compute);
+    /// `None` when it does not, and the (empty or indenter-only) field was made under the lock.
+    touching_world: Option<SimWorld>,
+}
+
+impl SimCamera {
+    /// The part of a frame that needs the world's lock, which the hand and the arm wait on:
+    /// steps the world to now, integrates this fingertip's slip and, when its dome touches,
+    /// copies the world. `Ok(None)` when no new frame is due. [`TactileCamera::latest_frame`]
+    /// is this and [`SimCamera::develop`]; a capture thread calls them apart, to hold the
+    /// lock at a priority no worker preempts (pptac-lab's `capture`).
+    pub fn expose(&mut self) -> Result<Option<Exposure>, DeviceError> {
         let now = self.clock.now();
         let frame_index = (now.as_secs_f64() * self.rate_hz).floor() as u64;
         if self.last_frame_index == Some(frame_index) {
@@ -547,27 +569,38 @@ impl TactileCamera for SimCamera {
         shared.advance_to(now);
         let captured_at = LabTime::from_secs_f64(frame_index as f64 / self.rate_hz);
         let slip = self.update_slip(&mut shared, captured_at);
-        // A touching dome's field takes milliseconds: it is computed on a copy of the world,
-        // so that the lock, which the hand and the arm wait on, is held only to step it.
-        if shared.world.contacts()[self.sensor.index()].max_indentation_mm > 0.0 {
-            let view = shared.world.clone();
-            drop(shared);
-            self.update_field(&view, &slip);
-        } else {
-            self.update_field(&shared.world, &slip);
-            drop(shared);
-        }
-        let pixels = self.render(frame_index);
+        let touching_world =
+            if shared.world.contacts()[self.sensor.index()].max_indentation_mm > 0.0 {
+                Some(shared.world.clone())
+            } else {
+                self.update_field(&shared.world, &slip);
+                None
+            };
         self.last_frame_index = Some(frame_index);
+        Ok(Some(Exposure {
+            frame_index,
+            captured_at,
+            slip,
+            touching_world,
+        }))
+    }
+
+    /// The rest of `exposure`'s frame, without the world's lock: a touching dome's contact
+    /// field, then the image.
+    pub fn develop(&mut self, exposure: Exposure) -> TactileFrame {
+        if let Some(world) = &exposure.touching_world {
+            self.update_field(world, &exposure.slip);
+        }
+        let pixels = self.render(exposure.frame_index);
         self.sequence += 1;
-        Ok(Some(TactileFrame {
+        TactileFrame {
             sensor: self.sensor,
             sequence: self.sequence,
-            captured_at,
+            captured_at: exposure.captured_at,
             width: self.optics.intrinsics().width,
             height: self.optics.intrinsics().height,
             pixels,
-        }))
+        }
     }
 }
 

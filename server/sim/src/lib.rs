@@ -24,8 +24,8 @@ pub mod testing;
 mod world;
 
 pub use devices::{
-    MAX_FORCED_SLIP_MM_S, MAX_HAND_STALL_MS, SharedWorld, SimArm, SimCamera, SimFaults, SimHand,
-    WorldHandle, render_sensor,
+    Exposure, MAX_FORCED_SLIP_MM_S, MAX_HAND_STALL_MS, SharedWorld, SimArm, SimCamera, SimFaults,
+    SimHand, WorldHandle, render_sensor,
 };
 pub use hand_model::{FingertipKinematics, UrdfHand};
 pub use lab::{JIG_PIN_RADIUS_MM, SimLab, SimLabConfig};
