@@ -219,6 +219,14 @@ impl CpuFeatures {
             extensions: detected_extensions(),
         }
     }
+
+    /// Whether the CPU has an int8 dot-product instruction (AVX-512 VNNI or AVX-VNNI), which
+    /// ONNX Runtime's int8 matrix products use instead of AVX2's multiply-add pairs.
+    pub fn has_vnni(&self) -> bool {
+        self.extensions
+            .iter()
+            .any(|&extension| extension == "AVX-VNNI" || extension == "AVX-512VNNI")
+    }
 }
 
 #[cfg(target_arch = "x86_64")]

@@ -37,5 +37,8 @@ pub use sampler::{
 pub use schedule::NoiseSchedule;
 pub use window::{FUTURE_FRAMES, PREFIX_FRAMES, Prediction, StateHistory, StateWindow};
 
+/// The CPU [`PolicyOptions::for_cpu`] chooses for.
+pub use pptac_onnx::CpuFeatures;
+
 /// Numbers per state frame (docs/state.md).
 pub use pptac_state::STATE_DIM;

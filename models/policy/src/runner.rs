@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-use pptac_onnx::OnnxRuntime;
+use pptac_onnx::{CpuFeatures, OnnxRuntime};
 
 use crate::error::PolicyError;
 use crate::metadata::PolicyMetadata;
@@ -26,6 +26,21 @@ pub struct PolicyOptions {
     pub spinning: bool,
     /// Denoiser calls per prediction (the paper: 10).
     pub sampler_calls: u32,
+}
+
+impl PolicyOptions {
+    /// What the live lab's policy runs with on `cpu` unless the lab file says: one thread on
+    /// a CPU with VNNI (one core runs the int8 10-call loop in about half the 11 ms target),
+    /// two spin-waiting threads on one without it that has a second core (one AVX2 core takes
+    /// 13-15 ms, two 10-11 ms; docs/policy.md).
+    pub fn for_cpu(cpu: &CpuFeatures) -> Self {
+        let two_threads = !cpu.has_vnni() && cpu.cpus >= 2;
+        Self {
+            intra_threads: if two_threads { 2 } else { 1 },
+            spinning: two_threads,
+            ..Self::default()
+        }
+    }
 }
 
 impl Default for PolicyOptions {
@@ -171,5 +186,32 @@ impl PolicyRunner {
     /// The noise schedule.
     pub fn schedule(&self) -> &NoiseSchedule {
         &self.schedule
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cpu(cpus: usize, extensions: &[&'static str]) -> CpuFeatures {
+        CpuFeatures {
+            model: "test".to_owned(),
+            cpus,
+            extensions: extensions.to_vec(),
+        }
+    }
+
+    #[test]
+    fn the_second_core_spins_only_without_vnni() {
+        let avx2 = ["AVX2", "FMA", "F16C"];
+        let one = PolicyOptions::for_cpu(&cpu(2, &["AVX2", "FMA", "AVX-512F", "AVX-512VNNI"]));
+        assert_eq!((one.intra_threads, one.spinning), (1, false));
+        let one = PolicyOptions::for_cpu(&cpu(8, &["AVX2", "FMA", "AVX-VNNI"]));
+        assert_eq!((one.intra_threads, one.spinning), (1, false));
+        let two = PolicyOptions::for_cpu(&cpu(2, &avx2));
+        assert_eq!((two.intra_threads, two.spinning), (2, true));
+        assert_eq!(two.sampler_calls, 10);
+        let alone = PolicyOptions::for_cpu(&cpu(1, &avx2));
+        assert_eq!((alone.intra_threads, alone.spinning), (1, false));
     }
 }

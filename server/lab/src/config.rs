@@ -59,20 +59,14 @@ impl Default for RecordingsConfig {
 }
 
 /// How the live lab runs the policy (`[policy]`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields, default)]
 pub struct PolicyConfig {
-    /// ONNX Runtime threads for the policy's denoising loop, 1 or 2. Two spin-wait between
-    /// operators: faster on a CPU without VNNI, but they hold both cores while a prediction
-    /// runs, and the simulated lab's loop then overruns now and then (docs/policy.md).
-    pub threads: usize,
-}
-
-impl Default for PolicyConfig {
-    fn default() -> Self {
-        Self { threads: 1 }
-    }
+    /// ONNX Runtime threads for the policy's denoising loop, 1 or 2 (2 spin-wait between
+    /// operators). Unset: chosen from the CPU, 1 with VNNI, 2 on a CPU without it that has a
+    /// second core (`pptac_policy::PolicyOptions::for_cpu`, docs/policy.md).
+    pub threads: Option<usize>,
 }
 
 /// Slip detection settings (`[slip]`).
@@ -375,7 +369,9 @@ impl LabConfig {
             "",
         )?;
         within("server.max_websockets", server.max_websockets, 1..=1000, "")?;
-        within("policy.threads", self.policy.threads, 1..=2, "")?;
+        if let Some(threads) = self.policy.threads {
+            within("policy.threads", threads, 1..=2, "")?;
+        }
         within(
             "server.header_read_timeout_s",
             server.header_read_timeout_s,
@@ -500,6 +496,6 @@ mod tests {
             .to_string();
         assert!(error.contains("policy.threads"), "{error}");
         let config = LabConfig::parse("[policy]\nthreads = 2\n", "lab.toml").unwrap();
-        assert_eq!(config.policy.threads, 2);
+        assert_eq!(config.policy.threads, Some(2));
     }
 }

@@ -111,13 +111,28 @@ pub fn load_trial_models(policy: pptac_policy::PolicyOptions) -> Result<TrialMod
     })
 }
 
-/// How the live lab runs its policy (the lab file's `[policy]`).
+/// How the live lab runs its policy: the lab file's `[policy] threads`, else what suits this
+/// CPU; logged.
 fn live_policy_options(config: &pptac_lab::config::PolicyConfig) -> pptac_policy::PolicyOptions {
-    pptac_policy::PolicyOptions {
-        intra_threads: config.threads,
-        spinning: config.threads > 1,
-        ..pptac_policy::PolicyOptions::default()
-    }
+    let cpu = pptac_policy::CpuFeatures::detect();
+    let options = match config.threads {
+        Some(threads) => pptac_policy::PolicyOptions {
+            intra_threads: threads,
+            spinning: threads > 1,
+            ..pptac_policy::PolicyOptions::default()
+        },
+        None => pptac_policy::PolicyOptions::for_cpu(&cpu),
+    };
+    tracing::info!(
+        "policy: {} ONNX Runtime thread(s){} on {cpu}",
+        options.intra_threads,
+        if options.spinning {
+            ", spin-waiting"
+        } else {
+            ""
+        }
+    );
+    options
 }
 
 impl Services {

@@ -36,8 +36,9 @@ pub struct LoopBench {
     pub client_rate_hz: f64,
     /// Control-loop rate, Hz.
     pub rate_hz: f64,
-    /// The policy's ONNX Runtime threads in the trials phase (`[policy] threads`).
-    pub policy_threads: usize,
+    /// The policy's ONNX Runtime threads in the trials phase (`[policy] threads`; `None`:
+    /// chosen from the CPU).
+    pub policy_threads: Option<usize>,
 }
 
 /// The loop's timing over a phase and what the process used meanwhile.

@@ -33,9 +33,9 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 120.0)]
         rate_hz: f64,
         /// The policy's ONNX Runtime threads in the trials phase, 1 or 2 (the lab file's
-        /// `[policy] threads`; 2 spin-wait).
-        #[arg(long, default_value_t = 1)]
-        policy_threads: usize,
+        /// `[policy] threads`; 2 spin-wait). Default: chosen from the CPU, as the lab does.
+        #[arg(long)]
+        policy_threads: Option<usize>,
     },
     /// Grasp-motion synthesis: trajectories/s, loss distribution, solver against SGD.
     Synth {
@@ -54,10 +54,11 @@ pub enum BenchCommand {
     },
     /// The policy's 10-step denoising loop, fp32 and int8 (target <= 11 ms).
     Policy {
-        /// ONNX Runtime intra-op threads (2: the second core; int8 only).
-        #[arg(long, default_value_t = 1)]
-        threads: usize,
-        /// Let ONNX Runtime's threads spin-wait between operators.
+        /// ONNX Runtime intra-op threads (2: the second core; int8 only). Default: what the
+        /// live lab chooses for this CPU (2 spin-waiting without VNNI, else 1).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Let ONNX Runtime's threads spin-wait between operators (with `--threads`).
         #[arg(long)]
         spin: bool,
     },
@@ -111,7 +112,17 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
             trials_per_cell,
             threads,
         } => experiment::run(trials_per_cell, threads),
-        BenchCommand::Policy { threads, spin } => policy::run(threads.max(1), spin),
+        BenchCommand::Policy { threads, spin } => {
+            let options = match threads {
+                Some(threads) => pptac_policy::PolicyOptions {
+                    intra_threads: threads.max(1),
+                    spinning: spin,
+                    ..pptac_policy::PolicyOptions::default()
+                },
+                None => pptac_policy::PolicyOptions::for_cpu(&pptac_policy::CpuFeatures::detect()),
+            };
+            policy::run(options.intra_threads, options.spinning)
+        }
         BenchCommand::Maps {
             seconds,
             clients,
