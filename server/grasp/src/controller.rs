@@ -619,46 +619,69 @@ mod tests {
         }
     }
 
-    #[test]
-    fn the_press_after_three_contacts_descends_until_the_target_depth() {
-        let kinematics = Arc::new(HandKinematics::pptac().unwrap());
-        let settings = GraspSettings {
-            approach_s: 0.0,
-            ..GraspSettings::default()
-        };
-        let target_mm = settings.target_depth_mm;
-        let mut controller =
-            GraspController::new(settings, kinematics, Box::new(Still), true, None, [0.0; 2]);
-        let q_rad = [0.0; 16];
-        let world_from_wrist = Isometry3::translation(0.0, 0.0, 0.13);
-        let mut command = GraspCommand {
-            joint_goal_rad: q_rad,
-            world_from_wrist,
-        };
-        let mut time_s = 0.0;
-        let mut tick = |controller: &mut GraspController, command: &mut GraspCommand, depth_mm| {
-            time_s += 1.0 / 120.0;
+    /// A controller on the real hand's kinematics that establishes contact from a fixed
+    /// pose (the wrist 13 cm up, `q_rad`), ticked at 120 Hz with given dome depths.
+    struct Ticking {
+        controller: GraspController,
+        command: GraspCommand,
+        q_rad: JointVector,
+        world_from_wrist: Isometry3<f64>,
+        time_s: f64,
+    }
+
+    impl Ticking {
+        fn new(q_rad: impl FnOnce(&HandKinematics) -> JointVector) -> Self {
+            let kinematics = Arc::new(HandKinematics::pptac().unwrap());
+            let q_rad = q_rad(&kinematics);
+            let settings = GraspSettings {
+                approach_s: 0.0,
+                ..GraspSettings::default()
+            };
+            let controller =
+                GraspController::new(settings, kinematics, Box::new(Still), true, None, [0.0; 2]);
+            let world_from_wrist = Isometry3::translation(0.0, 0.0, 0.13);
+            Self {
+                controller,
+                command: GraspCommand {
+                    joint_goal_rad: q_rad,
+                    world_from_wrist,
+                },
+                q_rad,
+                world_from_wrist,
+                time_s: 0.0,
+            }
+        }
+
+        /// One tick with the domes at `depth_mm` (thumb, index, middle, ring): the phase after it.
+        fn tick(&mut self, depth_mm: [f64; 4]) -> Phase {
+            self.time_s += 1.0 / 120.0;
             let observation = GraspObservation {
-                time_s,
-                q_rad: &q_rad,
-                world_from_wrist: &world_from_wrist,
-                deformation_depth_mm: [depth_mm; 4],
+                time_s: self.time_s,
+                q_rad: &self.q_rad,
+                world_from_wrist: &self.world_from_wrist,
+                deformation_depth_mm: depth_mm,
                 p_slip: [None; 4],
                 slip: [false; 4],
             };
-            controller.tick(&observation, command);
-            controller.phase().clone()
-        };
+            self.controller.tick(&observation, &mut self.command);
+            self.controller.phase().clone()
+        }
+    }
+
+    #[test]
+    fn the_press_after_three_contacts_descends_until_the_target_depth() {
+        let mut ticking = Ticking::new(|_| [0.0; 16]);
+        let target_mm = GraspSettings::default().target_depth_mm;
         // Approach, then all four domes touch at once on the first descent tick.
-        tick(&mut controller, &mut command, 0.0);
-        assert_eq!(tick(&mut controller, &mut command, 0.3), Phase::Press);
-        let before_m = command.world_from_wrist.translation.z;
-        assert_eq!(tick(&mut controller, &mut command, 0.6), Phase::Press);
+        ticking.tick([0.0; 4]);
+        assert_eq!(ticking.tick([0.3; 4]), Phase::Press);
+        let before_m = ticking.command.world_from_wrist.translation.z;
+        assert_eq!(ticking.tick([0.6; 4]), Phase::Press);
         assert!(
-            command.world_from_wrist.translation.z < before_m,
+            ticking.command.world_from_wrist.translation.z < before_m,
             "the press lowers the wrist"
         );
-        assert_eq!(tick(&mut controller, &mut command, target_mm), Phase::Close);
+        assert_eq!(ticking.tick([target_mm; 4]), Phase::Close);
     }
 
     /// Thumb first, then the middle fingertip: the index and ring fingertips' centroid is on
@@ -666,51 +689,27 @@ mod tests {
     /// turns towards the lower of them instead of giving up.
     #[test]
     fn thumb_then_middle_contact_still_gives_a_rotation_axis() {
-        let kinematics = Arc::new(HandKinematics::pptac().unwrap());
-        let q_rad = pptac_synth::PinchMotion::nominal(&kinematics).initial_q_rad;
-        let settings = GraspSettings {
-            approach_s: 0.0,
-            ..GraspSettings::default()
-        };
-        let mut controller =
-            GraspController::new(settings, kinematics, Box::new(Still), true, None, [0.0; 2]);
-        let world_from_wrist = Isometry3::translation(0.0, 0.0, 0.13);
-        let mut command = GraspCommand {
-            joint_goal_rad: q_rad,
-            world_from_wrist,
-        };
-        let mut time_s = 0.0;
-        let mut tick = |controller: &mut GraspController, command: &mut GraspCommand, depth_mm| {
-            time_s += 1.0 / 120.0;
-            let observation = GraspObservation {
-                time_s,
-                q_rad: &q_rad,
-                world_from_wrist: &world_from_wrist,
-                deformation_depth_mm: depth_mm,
-                p_slip: [None; 4],
-                slip: [false; 4],
-            };
-            controller.tick(&observation, command);
-            controller.phase().clone()
-        };
-        tick(&mut controller, &mut command, [0.0; 4]);
+        let mut ticking =
+            Ticking::new(|kinematics| pptac_synth::PinchMotion::nominal(kinematics).initial_q_rad);
+        ticking.tick([0.0; 4]);
         let thumb = [0.3, 0.0, 0.0, 0.0];
         let thumb_and_middle = [0.3, 0.0, 0.3, 0.0];
+        assert_eq!(ticking.tick(thumb), Phase::RotateAboutContact);
+        assert_eq!(ticking.tick(thumb_and_middle), Phase::RotateAboutAxis);
+        let before = ticking.command.world_from_wrist;
         assert_eq!(
-            tick(&mut controller, &mut command, thumb),
-            Phase::RotateAboutContact
-        );
-        assert_eq!(
-            tick(&mut controller, &mut command, thumb_and_middle),
-            Phase::RotateAboutAxis
-        );
-        let before = command.world_from_wrist;
-        assert_eq!(
-            tick(&mut controller, &mut command, thumb_and_middle),
+            ticking.tick(thumb_and_middle),
             Phase::RotateAboutAxis,
             "{:?}",
-            controller.verdict()
+            ticking.controller.verdict()
         );
-        assert!(command.world_from_wrist.rotation.angle_to(&before.rotation) > 0.0);
+        assert!(
+            ticking
+                .command
+                .world_from_wrist
+                .rotation
+                .angle_to(&before.rotation)
+                > 0.0
+        );
     }
 }
