@@ -29,17 +29,23 @@ pub struct PolicyOptions {
 }
 
 impl PolicyOptions {
+    /// `intra_threads` ONNX Runtime threads, spin-waiting when there are several (with spin-
+    /// waiting off each parallel operator pays a thread wake-up and two threads lose to one).
+    pub fn with_threads(intra_threads: usize) -> Self {
+        Self {
+            intra_threads,
+            spinning: intra_threads > 1,
+            ..Self::default()
+        }
+    }
+
     /// What the live lab's policy runs with on `cpu` unless the lab file says: one thread on
     /// a CPU with VNNI (one core runs the int8 10-call loop in about half the 11 ms target),
     /// two spin-waiting threads on one without it that has a second core (one AVX2 core takes
-    /// 13-15 ms, two 10-11 ms; docs/policy.md).
+    /// 13-17 ms, two 7.8-11 ms; docs/policy.md).
     pub fn for_cpu(cpu: &CpuFeatures) -> Self {
         let two_threads = !cpu.has_vnni() && cpu.cpus >= 2;
-        Self {
-            intra_threads: if two_threads { 2 } else { 1 },
-            spinning: two_threads,
-            ..Self::default()
-        }
+        Self::with_threads(if two_threads { 2 } else { 1 })
     }
 }
 

@@ -116,11 +116,7 @@ pub fn load_trial_models(policy: pptac_policy::PolicyOptions) -> Result<TrialMod
 fn live_policy_options(config: &pptac_lab::config::PolicyConfig) -> pptac_policy::PolicyOptions {
     let cpu = pptac_policy::CpuFeatures::detect();
     let options = match config.threads {
-        Some(threads) => pptac_policy::PolicyOptions {
-            intra_threads: threads,
-            spinning: threads > 1,
-            ..pptac_policy::PolicyOptions::default()
-        },
+        Some(threads) => pptac_policy::PolicyOptions::with_threads(threads),
         None => pptac_policy::PolicyOptions::for_cpu(&cpu),
     };
     tracing::info!(

@@ -115,9 +115,8 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Policy { threads, spin } => {
             let options = match threads {
                 Some(threads) => pptac_policy::PolicyOptions {
-                    intra_threads: threads.max(1),
                     spinning: spin,
-                    ..pptac_policy::PolicyOptions::default()
+                    ..pptac_policy::PolicyOptions::with_threads(threads.max(1))
                 },
                 None => pptac_policy::PolicyOptions::for_cpu(&pptac_policy::CpuFeatures::detect()),
             };
